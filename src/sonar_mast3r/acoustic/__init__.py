@@ -1,0 +1,1 @@
+"""Acoustic reconstruction (OASIS): sonar image geometry, carving, meshes, depth rendering."""

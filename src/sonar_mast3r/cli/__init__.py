@@ -1,0 +1,1 @@
+"""The ``sonar-mast3r`` command line."""

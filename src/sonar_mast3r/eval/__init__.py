@@ -1,0 +1,1 @@
+"""Evaluation: reconstruction accuracy and completeness, object sizes, trajectories, reports."""

@@ -1,0 +1,1 @@
+"""Opti-acoustic fusion: scale estimation, matching, keyframes, factor graph, the pipeline."""

@@ -1,0 +1,100 @@
+"""The dataset container every stage reads: an acoustic pass, an optical pass, calibration,
+and optional ground truth. Readers live in :mod:`sonar_mast3r.io.oasis` and
+:mod:`sonar_mast3r.io.native`; :func:`sonar_mast3r.io.load_dataset` picks one by folder layout.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from sonar_mast3r.io.camera import CameraFrame, CameraModel
+from sonar_mast3r.io.grid import OccupancyGrid
+from sonar_mast3r.io.sonar import SonarFrame, SonarGeometry
+
+
+@dataclass(eq=False)
+class AcousticPass:
+    """Sonar frames of one trajectory (e.g. the fast, low-profile sweep)."""
+
+    geometry: SonarGeometry
+    frames: list[SonarFrame]
+
+    def poses(self) -> np.ndarray:
+        """Sonar-to-world poses, float64 (N, 4, 4)."""
+        return np.stack([f.pose for f in self.frames]) if self.frames else np.zeros((0, 4, 4))
+
+    def timestamps(self) -> np.ndarray:
+        """Timestamps, float64 (N,) seconds."""
+        return np.array([f.timestamp for f in self.frames], dtype=np.float64)
+
+
+@dataclass(eq=False)
+class OpticalPass:
+    """Camera frames of one trajectory (e.g. the slow, object-centric pass)."""
+
+    camera: CameraModel
+    frames: list[CameraFrame]
+
+    def poses(self) -> np.ndarray:
+        """Camera-to-world poses (OpenCV camera frame), float64 (N, 4, 4)."""
+        return np.stack([f.pose for f in self.frames]) if self.frames else np.zeros((0, 4, 4))
+
+    def timestamps(self) -> np.ndarray:
+        """Timestamps, float64 (N,) seconds."""
+        return np.array([f.timestamp for f in self.frames], dtype=np.float64)
+
+
+@dataclass(eq=False)
+class Calibration:
+    """Fixed extrinsics of the sensors on the wrist (sensor-to-wrist, float64 4x4), if known."""
+
+    T_wrist_sonar: np.ndarray | None = None
+    T_wrist_camera: np.ndarray | None = None
+
+
+@dataclass(eq=False)
+class ObjectTruth:
+    """Ground truth of one scene object and the definition of its reported size."""
+
+    name: str
+    size: float
+    """True size in metres, measured as ``size_definition`` says."""
+    size_definition: str
+    """``"obb_max_extent"`` (largest side of the oriented box) or ``"diameter"``."""
+    center: np.ndarray
+    """Oriented-box centre, world frame, (3,)."""
+    rotation: np.ndarray
+    """Oriented-box axes as columns, world frame, (3, 3)."""
+    extents: np.ndarray
+    """Full box side lengths along the three axes, (3,) metres."""
+    size_axis: int | None = None
+    """Box axis along which ``size`` is measured (``None``: the largest extent)."""
+    mesh_path: Path | None = None
+
+
+@dataclass(eq=False)
+class GroundTruth:
+    """Exact scene truth (simulated datasets): meshes, objects, optional occupancy."""
+
+    scene_mesh_path: Path | None = None
+    """Mesh of the whole scene (tank, floor, objects) in the world frame."""
+    objects: list[ObjectTruth] = field(default_factory=list)
+    occupancy: OccupancyGrid | None = None
+
+
+@dataclass(eq=False)
+class Dataset:
+    """One recording (real or simulated)."""
+
+    root: Path
+    name: str
+    acoustic: AcousticPass | None = None
+    optical: OpticalPass | None = None
+    calibration: Calibration = field(default_factory=Calibration)
+    ground_truth: GroundTruth | None = None
+    metadata: dict[str, Any] = field(default_factory=dict)
+    """Free-form facts (format version, turbidity in NTU, simulator seed, source, ...)."""

@@ -1,0 +1,91 @@
+"""Occupancy voxel grids and their ``occupancy.npz`` file.
+
+Voxel ``(a, b, c)`` covers ``origin + [a, a+1) * voxel_size`` on each axis; its centre is
+``origin + (a + 0.5) * voxel_size`` (world frame, metres).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from sonar_mast3r.errors import DatasetError
+from sonar_mast3r.io.atomic import write_npz
+
+
+@dataclass(eq=False)
+class OccupancyGrid:
+    """A boolean occupancy grid with optional per-voxel observation counts."""
+
+    occupied: np.ndarray
+    """bool (X, Y, Z)."""
+    origin: np.ndarray
+    """World coordinates of the grid's minimum corner, float64 (3,)."""
+    voxel_size: float
+    obs_count: np.ndarray | None = None
+    """Times each voxel was observed, (X, Y, Z)."""
+    occ_count: np.ndarray | None = None
+    """Times each voxel was seen occupied, (X, Y, Z)."""
+
+    @property
+    def shape(self) -> tuple[int, int, int]:
+        return tuple(self.occupied.shape)  # type: ignore[return-value]
+
+    def centers(self, indices: np.ndarray) -> np.ndarray:
+        """World coordinates (N, 3) of voxel centres for integer indices (N, 3)."""
+        return self.origin + (np.asarray(indices) + 0.5) * self.voxel_size
+
+    def occupied_centers(self) -> np.ndarray:
+        """World coordinates (N, 3) of the centres of all occupied voxels."""
+        return self.centers(np.argwhere(self.occupied))
+
+    def save(self, path: str | Path) -> None:
+        """Write ``occupancy.npz`` atomically.
+
+        Keys: occupied, obs_count, occ_count, origin, voxel_size.
+        """
+        zeros = np.zeros(self.occupied.shape, dtype=np.int32)
+        write_npz(
+            path,
+            occupied=self.occupied.astype(bool),
+            obs_count=self.obs_count if self.obs_count is not None else zeros,
+            occ_count=self.occ_count if self.occ_count is not None else zeros,
+            origin=np.asarray(self.origin, dtype=np.float64),
+            voxel_size=np.float64(self.voxel_size),
+        )
+
+    @classmethod
+    def load(cls, path: str | Path) -> OccupancyGrid:
+        """Read an ``occupancy.npz`` written by :meth:`save`, validating keys and shapes."""
+        path = Path(path)
+        if path.is_dir():
+            path = path / "occupancy.npz"
+        if not path.is_file():
+            raise DatasetError(path, "occupancy file not found (run `sonar-mast3r acoustic` first)")
+        try:
+            with np.load(path, allow_pickle=False) as z:
+                data = {k: z[k] for k in z.files}
+        except Exception as exc:  # corrupt zip, truncated file, object arrays
+            raise DatasetError(path, f"cannot read occupancy archive: {exc}") from None
+        missing = {"occupied", "origin", "voxel_size"} - data.keys()
+        if missing:
+            raise DatasetError(path, f"missing keys {sorted(missing)}")
+        occ = data["occupied"]
+        if occ.ndim != 3:
+            raise DatasetError(path, f"'occupied' has shape {occ.shape}, expected (X, Y, Z)")
+        origin = np.asarray(data["origin"], dtype=np.float64)
+        voxel = float(data["voxel_size"])
+        if origin.shape != (3,) or not np.all(np.isfinite(origin)):
+            raise DatasetError(path, f"'origin' must be 3 finite numbers, got {origin!r}")
+        if not (np.isfinite(voxel) and voxel > 0):
+            raise DatasetError(path, f"'voxel_size' must be positive, got {voxel!r}")
+        counts = {}
+        for key in ("obs_count", "occ_count"):
+            if key in data:
+                if data[key].shape != occ.shape:
+                    raise DatasetError(path, f"{key!r} shape {data[key].shape} != {occ.shape}")
+                counts[key] = data[key]
+        obs, occ_c = counts.get("obs_count"), counts.get("occ_count")
+        return cls(occ.astype(bool), origin, voxel, obs, occ_c)

@@ -1,0 +1,1 @@
+"""Optical preprocessing: fisheye rectification, resizing for the backend, colour correction."""

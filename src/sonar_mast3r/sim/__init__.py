@@ -1,0 +1,1 @@
+"""Simulator of the opti-acoustic tank with turbidity and exact ground truth."""

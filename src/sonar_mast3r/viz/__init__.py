@@ -1,0 +1,1 @@
+"""Visualisation: the rerun live viewer and static figures."""
