@@ -10,6 +10,7 @@ from sonar_mast3r.io.dataset import (
     OpticalPass,
 )
 from sonar_mast3r.io.grid import OccupancyGrid
+from sonar_mast3r.io.loader import detect_layout, load_dataset
 from sonar_mast3r.io.sonar import SonarFrame, SonarGeometry
 
 __all__ = [
@@ -26,4 +27,6 @@ __all__ = [
     "PinholeCamera",
     "SonarFrame",
     "SonarGeometry",
+    "detect_layout",
+    "load_dataset",
 ]

@@ -1,0 +1,95 @@
+"""One entry point for every dataset layout: :func:`load_dataset` detects which reader to use.
+
+Detection order:
+
+1. a ROS recording: a file ending in ``.bag`` (ROS 1), ``.db3`` or ``.mcap`` (ROS 2), or a
+   ROS 2 bag folder (``metadata.yaml`` next to ``*.db3`` / ``*.mcap`` files);
+2. a native dataset folder: ``meta.json`` (see ``docs/dataset-format.md``);
+3. an OASIS folder: ``son_poses.pkl`` (see :mod:`sonar_mast3r.io.oasis`).
+"""
+
+from __future__ import annotations
+
+import importlib
+from pathlib import Path
+from typing import Any, Literal
+
+from sonar_mast3r.errors import DatasetError, RecordingError
+from sonar_mast3r.io.dataset import Dataset
+
+DatasetKind = Literal["native", "oasis", "ros"]
+
+ROS_SUFFIXES = (".bag", ".db3", ".mcap")
+NATIVE_META = "meta.json"
+OASIS_MARKER = "son_poses.pkl"
+
+
+def detect_layout(path: str | Path) -> DatasetKind:
+    """Which reader handles ``path``: ``"native"``, ``"oasis"`` or ``"ros"``.
+
+    Raises :class:`DatasetError` when the path does not exist or matches no known layout.
+    """
+    path = Path(path)
+    if not path.exists():
+        raise DatasetError(path, "dataset path does not exist")
+    if path.is_file():
+        if path.suffix.lower() in ROS_SUFFIXES:
+            return "ros"
+        if path.name == NATIVE_META:
+            return "native"
+        raise DatasetError(
+            path,
+            f"not a dataset: a file must be a ROS recording ({', '.join(ROS_SUFFIXES)}); "
+            "otherwise pass the dataset folder",
+        )
+    if (path / NATIVE_META).is_file():
+        return "native"
+    if (path / OASIS_MARKER).is_file():
+        return "oasis"
+    if (path / "metadata.yaml").is_file() and any(
+        p.suffix.lower() in (".db3", ".mcap") for p in path.iterdir()
+    ):
+        return "ros"
+    raise DatasetError(
+        path,
+        f"unknown dataset layout: expected {NATIVE_META} (native dataset), {OASIS_MARKER} "
+        "(OASIS folder) or a ROS bag (.bag, .db3, .mcap, or a ROS 2 bag folder)",
+    )
+
+
+def load_dataset(path: str | Path, **kwargs: Any) -> Dataset:
+    """Load any supported dataset, choosing the reader from the layout (:func:`detect_layout`).
+
+    Keyword arguments go to the reader: :func:`sonar_mast3r.io.native.read_native`,
+    :func:`sonar_mast3r.io.oasis.read_oasis` (e.g. ``max_frames``, ``progress``, ``sidecar``)
+    or ``sonar_mast3r.io.ros.read_recording``.
+    """
+    path = Path(path)
+    kind = detect_layout(path)
+    if kind == "native":
+        from sonar_mast3r.io.native import read_native
+
+        return read_native(path.parent if path.is_file() else path, **kwargs)
+    if kind == "oasis":
+        from sonar_mast3r.io.oasis import read_oasis
+
+        return read_oasis(path, **kwargs)
+    return _read_ros(path, **kwargs)
+
+
+def _read_ros(path: Path, **kwargs: Any) -> Dataset:
+    # The ROS importer lives in its own module (another engineer's stage); resolve it lazily
+    # so that the base package works without it.
+    try:
+        module = importlib.import_module("sonar_mast3r.io.ros")
+    except ModuleNotFoundError as exc:
+        if exc.name != "sonar_mast3r.io.ros":
+            raise
+        module = None
+    reader = getattr(module, "read_recording", None)
+    if reader is None:
+        raise RecordingError(
+            f"{path}: ROS recordings are not supported yet by this installation "
+            "(sonar_mast3r.io.ros.read_recording is missing)"
+        )
+    return reader(path, **kwargs)
