@@ -1,0 +1,105 @@
+"""Factor graph: Sim(3) GN per connected component, Jacobians, alignment X."""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+
+from sonar_mast3r.fusion import graph, sim3
+from tests.doubles import look_at
+
+
+def _perturbed(T, g, s=0.02):
+    return sim3.retr(T, torch.randn(7, generator=g, dtype=torch.float64) * s)
+
+
+def test_factor_jacobian_matches_finite_differences() -> None:
+    g = torch.Generator().manual_seed(0)
+    Ta = _perturbed(sim3.identity(), g, 0.3)
+    Tb = _perturbed(sim3.identity(), g, 0.3)
+    Xb = torch.randn(1, 5, 3, generator=g, dtype=torch.float64) + torch.tensor(
+        [0, 0, 2.0], dtype=torch.float64
+    )
+    Xa = torch.randn(1, 5, 3, generator=g, dtype=torch.float64) + torch.tensor(
+        [0, 0, 2.0], dtype=torch.float64
+    )
+    ones = torch.ones(1, 5)
+    p = graph.GraphParams(huber=1e12, Q_conf=0.0)  # no robust weight: H = JᵀWJ exactly
+
+    def resid(Tb_):
+        P = sim3.act(sim3.relative(Ta, Tb_), Xb[0])
+        return torch.cat(
+            (
+                P / P.norm(dim=-1, keepdim=True) - Xa[0] / Xa[0].norm(dim=-1, keepdim=True),
+                P.norm(dim=-1, keepdim=True) - Xa[0].norm(dim=-1, keepdim=True),
+            ),
+            -1,
+        )
+
+    _H, gvec, _ = graph.factor_linear_system(
+        Ta[None], Tb[None], Xa, Xb, ones, ones, ones.bool(), ones, p
+    )
+    M = sim3.adjoint_inv(Ta)
+    g_b = M.T @ gvec[0]
+    # numerical gradient of 0.5 Σ w e² w.r.t. a left update of T_b
+    w = torch.tensor([1 / 0.003**2] * 3 + [1 / 100.0], dtype=torch.float64)
+    h = 1e-7
+    num = torch.zeros(7, dtype=torch.float64)
+    for k in range(7):
+        d = torch.zeros(7, dtype=torch.float64)
+        d[k] = h
+        fp = 0.5 * (w * resid(sim3.retr(Tb, d)) ** 2).sum()
+        fm = 0.5 * (w * resid(sim3.retr(Tb, -d)) ** 2).sum()
+        num[k] = (fp - fm) / (2 * h)
+    assert torch.allclose(g_b, num, rtol=1e-4, atol=1e-3)
+
+
+def test_chain_converges_and_split_graph_solves_each_component() -> None:
+    g = torch.Generator().manual_seed(1)
+    # Every keyframe "sees" the same world points, so factor n <-> n is an exact match.
+    Pw = torch.randn(600, 3, generator=g, dtype=torch.float64) * torch.tensor(
+        [0.2, 0.2, 0.05], dtype=torch.float64
+    )
+    pos = [
+        (-0.1, 0, 0.45),
+        (-0.06, 0.01, 0.45),
+        (-0.02, 0, 0.46),
+        (0.05, 0, 0.45),
+        (0.09, 0.01, 0.44),
+    ]
+    poses = [
+        sim3.from_matrix(torch.as_tensor(look_at(np.array(p), np.array([p[0] + 0.1, p[1], 0.0]))))
+        for p in pos
+    ]
+    X = [sim3.act(sim3.inv(T), Pw) for T in poses]
+    idx = torch.arange(600)
+    fg = graph.FactorGraph(graph.GraphParams(max_iters=8))
+    for a, b in ((0, 1), (1, 2), (0, 2), (3, 4)):  # two components: {0,1,2} and {3,4}
+        fg.add_factor(
+            graph.Factor(a, b, idx, idx, torch.ones(600, dtype=torch.bool), torch.full((600,), 4.0))
+        )
+    assert fg.components() == [[0, 1, 2], [3, 4]]
+    est = {k: (poses[k] if k in (0, 3) else _perturbed(poses[k], g)) for k in range(5)}
+    nodes = {k: graph.GraphNode(X[k], torch.full((600,), 5.0)) for k in range(5)}
+    rep = fg.optimize(est, nodes)
+    assert rep.cholesky_failures == 0 and rep.iterations[0] > 0 and rep.iterations[1] > 0
+    for k in (1, 2, 4):
+        err = sim3.log(sim3.relative(poses[k], est[k])).abs().max()
+        assert err < 1e-6, (k, err)
+
+
+def test_align_poses_recovers_transform() -> None:
+    g = torch.Generator().manual_seed(2)
+    T = torch.stack([_perturbed(sim3.identity(), g, 0.5) for _ in range(6)])
+    T[:, 7] = 1.0
+    Xtrue = sim3.exp(torch.tensor([0.1, -0.2, 0.05, 0.1, 0.2, -0.1, 0.0], dtype=torch.float64))
+    ref = sim3.mul(Xtrue.expand(6, 8), T)
+    Xest = graph.align_poses(T, sim3.matrix(ref))
+    assert torch.allclose(sim3.matrix(Xest), sim3.matrix(Xtrue), atol=1e-9)
+    # single keyframe: still well defined
+    X1 = graph.align_poses(T[:1], sim3.matrix(ref[:1]))
+    assert torch.allclose(sim3.matrix(X1), sim3.matrix(Xtrue), atol=1e-9)
+    Xs = sim3.exp(torch.tensor([0.1, -0.2, 0.05, 0.1, 0.2, -0.1, 0.1], dtype=torch.float64))
+    ref_s = sim3.mul(Xs.expand(6, 8), T)
+    Xest_s = graph.align_poses(T, ref_s, with_scale=True)
+    assert torch.allclose(sim3.matrix(Xest_s), sim3.matrix(Xs), atol=1e-6)

@@ -1,0 +1,73 @@
+"""Iterative projective matching + descriptor refinement (spec-mast3r-slam §5, §13.1)."""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+
+from sonar_mast3r.fusion import matching
+from sonar_mast3r.io import PinholeCamera
+from tests.doubles import cast_scene, look_at, world_descriptors
+
+
+def _pair(W: int = 96, H: int = 72):
+    cam = PinholeCamera(W, H, 0.9 * W, 0.9 * W, (W - 1) / 2, (H - 1) / 2)
+    rays = cam.rays(dtype=torch.float64)
+    T1 = look_at(np.array([0.0, 0.0, 0.45]), np.array([0.1, 0.0, 0.0]))
+    T2 = look_at(np.array([0.03, 0.01, 0.44]), np.array([0.12, 0.01, 0.0]))
+    out = []
+    for T in (T1, T2):
+        dw = rays @ torch.as_tensor(T[:3, :3]).T
+        d = cast_scene(torch.as_tensor(T[:3, 3]), dw)
+        out.append((torch.as_tensor(T), d.unsqueeze(-1) * rays))
+    (T1, X1), (T2, X2c) = out
+    T12 = torch.linalg.inv(T1) @ T2
+    X2 = X2c @ T12[:3, :3].T + T12[:3, 3]
+    Pw1 = X1 @ T1[:3, :3].T + T1[:3, 3]
+    Pw2 = X2c @ T2[:3, :3].T + T2[:3, 3]
+    return cam, X1, X2, world_descriptors(Pw1), world_descriptors(Pw2)
+
+
+def test_iterative_projection_recovers_correspondences() -> None:
+    cam, X1, X2, D1, D2 = _pair()
+    H, W = cam.height, cam.width
+    params = matching.MatchingParams(radius=0)
+    res = matching.match(X1[None].float(), X2[None].float(), D1[None], D2[None], params=params)
+    uv, inside = cam.project(X2.reshape(-1, 3))
+    # only queries whose true match lies inside the clamped interior can converge exactly
+    interior = (
+        inside & (uv[:, 0] > 1.5) & (uv[:, 0] < W - 2.5) & (uv[:, 1] > 1.5) & (uv[:, 1] < H - 2.5)
+    )
+    v = res.valid[0] & interior
+    assert v.float().mean() > 0.6
+    lin = res.idx[0][v]
+    est = torch.stack((lin % W, lin // W), -1).double()
+    err = (est + 0.5 - uv[v]).abs().max(-1).values  # integer match = truncation of the float pixel
+    assert (err < 1.01).float().mean() > 0.97
+    assert not res.valid[0][~inside].any()
+
+
+def test_descriptor_refinement_and_strided_queries() -> None:
+    cam, X1, X2, D1, D2 = _pair()
+    W = cam.width
+    q = matching.stride_queries(cam.height, W, 3)
+    res = matching.match(X1[None].float(), X2[None].float(), D1[None], D2[None], query_idx=q)
+    assert res.idx.shape == (1, q.numel())
+    uv, _ = cam.project(X2.reshape(-1, 3)[q])
+    v = res.valid[0]
+    lin = res.idx[0][v]
+    est = torch.stack((lin % W, lin // W), -1).double()
+    err = (est - uv[v]).norm(dim=-1)
+    assert v.float().mean() > 0.5
+    assert err.median() < 1.0
+
+
+def test_refine_matches_finds_planted_descriptor() -> None:
+    g = torch.Generator().manual_seed(0)
+    D1 = torch.randn(1, 40, 50, 8, generator=g)
+    D1 = D1 / D1.norm(dim=-1, keepdim=True)
+    target = torch.tensor([[[31, 22]]])  # (u, v)
+    D2q = D1[:, 22, 31][:, None]
+    start = torch.tensor([[[27, 20]]])  # reachable on the coarse (dilation 2) lattice
+    q = matching.refine_matches(D1, D2q, start, radius=3, dilation_max=2)
+    assert q.tolist() == target.tolist()

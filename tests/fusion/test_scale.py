@@ -1,0 +1,50 @@
+"""Acoustic RANSAC scale s_m and closed-form refinement s_p."""
+
+from __future__ import annotations
+
+import math
+
+import torch
+
+from sonar_mast3r.fusion import scale
+
+
+def test_ransac_scale_with_outliers_and_missing_acoustic() -> None:
+    g = torch.Generator().manual_seed(0)
+    H, W = 48, 64
+    D_true = 0.4 + torch.rand(H, W, generator=g)
+    s_true = 0.37
+    D_O = D_true / s_true
+    D_A = D_true * (1 + 0.01 * torch.randn(H, W, generator=g))
+    out = torch.rand(H, W, generator=g) < 0.3  # 30 % gross outliers (e.g. voxel bias, wrong hit)
+    D_A[out] = D_A[out] * (0.3 + torch.rand(int(out.sum()), generator=g))
+    D_A[:, :10] = float("nan")  # no acoustic hit
+    C = 1 + 3 * torch.rand(H, W, generator=g)
+    est = scale.ransac_scale(D_O, D_A, C, generator=g)
+    assert est.valid
+    assert abs(est.scale / s_true - 1) < 0.005
+    assert 0.5 < est.inlier_ratio < 0.85
+    mask = scale.depth_subset(D_O, D_A, C)
+    assert not mask[:, :10].any() and not mask[C.mean() >= C].any()
+
+
+def test_ransac_scale_invalid_without_pixels() -> None:
+    D = torch.ones(8, 8)
+    est = scale.ransac_scale(D, torch.full((8, 8), float("nan")), D)
+    assert not est.valid and math.isnan(est.scale) and est.n_pixels == 0
+
+
+def test_refine_scale_modes() -> None:
+    g = torch.Generator().manual_seed(1)
+    X_f = torch.randn(500, 3, generator=g, dtype=torch.float64) + torch.tensor(
+        [0, 0, 1.0], dtype=torch.float64
+    )
+    T = torch.eye(4, dtype=torch.float64)
+    c, s_ = math.cos(0.3), math.sin(0.3)
+    T[:3, :3] = torch.tensor([[c, -s_, 0], [s_, c, 0], [0, 0, 1]], dtype=torch.float64)
+    T[:3, 3] = torch.tensor([0.1, -0.05, 0.02], dtype=torch.float64)
+    X_k = (1.08 * X_f) @ T[:3, :3].T + T[:3, 3]
+    assert abs(scale.refine_scale(X_k, X_f, T) - 1.08) < 1e-9
+    X_k2 = 0.9 * (X_f @ T[:3, :3].T + T[:3, 3])
+    assert abs(scale.refine_scale(X_k2, X_f, T, mode="paper") - 0.9) < 1e-9
+    assert math.isnan(scale.refine_scale(X_k[:0], X_f[:0], T))
