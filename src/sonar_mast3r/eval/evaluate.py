@@ -1,0 +1,367 @@
+"""Evaluate a run against a dataset's ground truth and write ``metrics.json``.
+
+The schema of ``metrics.json`` is documented in ``docs/evaluation.md`` (``SCHEMA`` below is its
+version tag). Everything is computed in the world frame, in metres. A method without metric
+scale (the optical-only baseline) is evaluated after a similarity alignment to the ground
+truth (``alignment="sim3"``): Umeyama on keyframe camera positions, refined by trimmed
+similarity ICP of the points to the GT surface.
+"""
+
+from __future__ import annotations
+
+import datetime as _dt
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Literal
+
+import numpy as np
+from pydantic import BaseModel, Field
+from scipy.spatial import cKDTree
+
+from sonar_mast3r.errors import DatasetError
+from sonar_mast3r.eval.metrics import (
+    DEFAULT_THRESHOLDS,
+    OccupancyMetrics,
+    SurfaceMetrics,
+    grid_iou,
+    sample_surface,
+    surface_iou,
+    surface_metrics,
+)
+from sonar_mast3r.eval.objects import ObjectSizeConfig, SizeTable, points_in_obb, size_table
+from sonar_mast3r.eval.rundir import RunOutputs
+from sonar_mast3r.eval.trajectory import (
+    TrajectoryMetrics,
+    interpolate_poses,
+    trajectory_errors,
+    umeyama,
+)
+from sonar_mast3r.io.atomic import write_json
+from sonar_mast3r.io.dataset import Dataset, GroundTruth
+
+SCHEMA = "sonar-mast3r/metrics/v1"
+
+#: Workspace region of interest of the simulated tank (spec-simulator §7.2), metres.
+WORKSPACE_LO = (-0.45, -0.7, -0.05)
+WORKSPACE_HI = (0.85, 0.7, 0.6)
+
+
+class EvalConfig(BaseModel):
+    """How a reconstruction is scored (spec-simulator §7.3)."""
+
+    thresholds: tuple[float, ...] = Field(DEFAULT_THRESHOLDS, description="F-score τ [m]")
+    surface_spacing: float = Field(
+        0.0015, description="GT surface sample spacing [m] (spec: 1 mm; 1.5 mm keeps 2 CPUs fast)"
+    )
+    roi_lo: tuple[float, float, float] | None = Field(WORKSPACE_LO, description="ROI min [m]")
+    roi_hi: tuple[float, float, float] | None = Field(WORKSPACE_HI, description="ROI max [m]")
+    object_margin: float = Field(
+        0.02, description="GT samples within this of an object box count as 'objects' [m]"
+    )
+    max_points: int = Field(400_000, description="reconstruction subsample for distances")
+    objects: ObjectSizeConfig = Field(default_factory=ObjectSizeConfig)
+    icp_iters: int = Field(20, description="similarity ICP iterations (alignment='sim3')")
+    icp_points: int = Field(20_000, description="points subsampled for the similarity ICP")
+    icp_trim: float = Field(0.8, description="fraction of nearest pairs kept per ICP step")
+    seed: int = 0
+
+
+class PreparedGroundTruth:
+    """GT surface samples and their k-d tree, built once and reused for many runs."""
+
+    def __init__(self, gt: GroundTruth, config: EvalConfig | None = None) -> None:
+        import trimesh
+
+        self.gt = gt
+        self.config = cfg = config or EvalConfig()
+        if gt.scene_mesh_path is None:
+            meshes = [o.mesh_path for o in gt.objects if o.mesh_path is not None]
+            if not meshes:
+                raise DatasetError(Path("."), "ground truth has no scene or object meshes")
+            mesh = trimesh.util.concatenate([_load_mesh(p) for p in meshes])
+        else:
+            mesh = _load_mesh(gt.scene_mesh_path)
+        lo = None if cfg.roi_lo is None else np.array(cfg.roi_lo)
+        hi = None if cfg.roi_hi is None else np.array(cfg.roi_hi)
+        self.samples = sample_surface(mesh, cfg.surface_spacing, lo=lo, hi=hi, seed=cfg.seed)
+        if len(self.samples) == 0:
+            raise DatasetError(Path(str(gt.scene_mesh_path)), "no GT surface inside the ROI")
+        self.tree = cKDTree(self.samples)
+        near = np.zeros(len(self.samples), dtype=bool)
+        for o in gt.objects:
+            near |= points_in_obb(self.samples, o, cfg.object_margin)
+        floor = cfg.objects.floor_z + cfg.objects.floor_clearance
+        self.object_mask = near & (self.samples[:, 2] >= floor)
+        self.object_samples = self.samples[self.object_mask]
+
+    def object_region(self, points: np.ndarray) -> np.ndarray:
+        """The points (N, 3) near a GT object (inside a box inflated by the size margin, above
+        the floor): what the "objects" accuracy is computed on."""
+        cfg = self.config
+        near = np.zeros(len(points), dtype=bool)
+        for o in self.gt.objects:
+            near |= points_in_obb(points, o, cfg.objects.margin)
+        floor = cfg.objects.floor_z + cfg.objects.floor_clearance
+        return points[near & (points[:, 2] >= floor)]
+
+    @classmethod
+    def from_dataset(cls, dataset: Dataset, config: EvalConfig | None = None):
+        if dataset.ground_truth is None:
+            raise DatasetError(dataset.root, "dataset has no ground truth (a simulated dataset?)")
+        return cls(dataset.ground_truth, config)
+
+
+def _load_mesh(path: Path):
+    import trimesh
+
+    path = Path(path)
+    if not path.is_file():
+        raise DatasetError(path, "ground-truth mesh not found")
+    try:
+        mesh = trimesh.load(path, force="mesh", process=False)
+    except Exception as exc:
+        raise DatasetError(path, f"cannot read mesh: {exc}") from None
+    return mesh
+
+
+def similarity_icp(
+    points: np.ndarray,
+    tree: cKDTree,
+    samples: np.ndarray,
+    init: np.ndarray,
+    iters: int = 30,
+    trim: float = 0.8,
+) -> np.ndarray:
+    """Refine a 4x4 similarity ``init`` so that ``init @ points`` lies on the GT samples.
+
+    Each step pairs every point with its nearest GT sample, keeps the ``trim`` closest pairs
+    and re-solves Umeyama with scale. Returns the refined 4x4 (sR | t).
+    """
+    S = init.copy()
+    for _ in range(iters):
+        p = points @ S[:3, :3].T + S[:3, 3]
+        d, j = tree.query(p, k=1, workers=-1)
+        keep = d <= np.quantile(d, trim)
+        if keep.sum() < 10:
+            break
+        s, R, t = umeyama(points[keep], samples[j[keep]], with_scale=True)
+        S_new = np.eye(4)
+        S_new[:3, :3], S_new[:3, 3] = s * R, t
+        if np.abs(S_new - S).max() < 1e-5:
+            S = S_new
+            break
+        S = S_new
+    return S
+
+
+@dataclass
+class EvalResult:
+    """Everything ``metrics.json`` holds for one run."""
+
+    method: str
+    produced: bool
+    scene: SurfaceMetrics | None = None
+    objects_surface: SurfaceMetrics | None = None
+    sizes: SizeTable | None = None
+    occupancy_gt: OccupancyMetrics | None = None
+    occupancy_surface: OccupancyMetrics | None = None
+    trajectory: TrajectoryMetrics | None = None
+    alignment: dict[str, Any] = field(default_factory=lambda: {"kind": "none", "scale": 1.0})
+    run: dict[str, Any] = field(default_factory=dict)
+    dataset: dict[str, Any] = field(default_factory=dict)
+    points_eval: np.ndarray | None = None
+    """The (aligned) points that were scored, kept for figures; not serialised."""
+    colors_eval: np.ndarray | None = None
+
+    @property
+    def mean_size_error_pct(self) -> float:
+        return 100.0 * self.sizes.mean_abs_rel_error if self.sizes else float("nan")
+
+    @property
+    def scale_bias_pct(self) -> float:
+        return 100.0 * self.sizes.scale_bias if self.sizes else float("nan")
+
+    def to_dict(self) -> dict[str, Any]:
+        return {
+            "schema": SCHEMA,
+            "created": _dt.datetime.now(_dt.UTC).isoformat(timespec="seconds"),
+            "method": self.method,
+            "dataset": self.dataset,
+            "run": self.run,
+            "reconstruction_produced": self.produced,
+            "alignment": self.alignment,
+            "surface": {
+                "scene": self.scene.to_dict() if self.scene else None,
+                "objects": self.objects_surface.to_dict() if self.objects_surface else None,
+            },
+            "object_sizes": self.sizes.to_dict() if self.sizes else None,
+            "occupancy": {
+                "vs_gt_occupancy": self.occupancy_gt.to_dict() if self.occupancy_gt else None,
+                "vs_gt_surface": self.occupancy_surface.to_dict()
+                if self.occupancy_surface
+                else None,
+            },
+            "trajectory": self.trajectory.to_dict() if self.trajectory else None,
+        }
+
+    def write(self, path: str | Path) -> None:
+        """Write ``metrics.json`` atomically (NaN becomes ``null``)."""
+        write_json(path, _nan_to_none(self.to_dict()))
+
+
+def _nan_to_none(obj: Any) -> Any:
+    if isinstance(obj, dict):
+        return {k: _nan_to_none(v) for k, v in obj.items()}
+    if isinstance(obj, list | tuple):
+        return [_nan_to_none(v) for v in obj]
+    if isinstance(obj, float | np.floating) and not np.isfinite(obj):
+        return None
+    return obj
+
+
+def dataset_info(dataset: Dataset) -> dict[str, Any]:
+    """The few dataset facts a report needs (name, root, NTU, preset when known)."""
+    md = dataset.metadata or {}
+    info = {"name": dataset.name, "root": str(dataset.root)}
+    for key in ("ntu", "preset", "seed", "source"):
+        if key in md:
+            info[key] = md[key]
+    if "ntu" not in info and isinstance(md.get("water"), dict) and "ntu" in md["water"]:
+        info["ntu"] = md["water"]["ntu"]
+    return info
+
+
+def reference_camera_poses(dataset: Dataset) -> tuple[np.ndarray, np.ndarray] | None:
+    """Reference camera trajectory (timestamps (N,), T_WC (N, 4, 4)) for trajectory errors.
+
+    The true poses when the ground truth carries them (simulated data:
+    ``GroundTruth.camera_poses``, one per optical frame), else the recorded arm poses.
+    """
+    if dataset.optical is None or not dataset.optical.frames:
+        return None
+    t = dataset.optical.timestamps()
+    gt = dataset.ground_truth
+    if gt is not None and gt.camera_poses is not None and len(gt.camera_poses) == len(t):
+        return t, np.asarray(gt.camera_poses, dtype=np.float64)
+    return t, dataset.optical.poses()
+
+
+def evaluate_points(
+    points: np.ndarray | None,
+    prepared: PreparedGroundTruth,
+    *,
+    method: str = "sonar-mast3r",
+    colors: np.ndarray | None = None,
+    alignment: Literal["none", "sim3"] = "none",
+    est_poses: tuple[np.ndarray, np.ndarray] | None = None,
+    ref_poses: tuple[np.ndarray, np.ndarray] | None = None,
+    grid=None,
+) -> EvalResult:
+    """Score reconstructed points (N, 3) (and optionally a voxel grid and keyframe poses).
+
+    Args:
+        points: world-frame points or None (no reconstruction).
+        prepared: GT samples (:class:`PreparedGroundTruth`).
+        alignment: ``"sim3"`` aligns points and poses to GT first (methods without metric
+            scale or world frame); ``"none"`` scores them as they are.
+        est_poses: (timestamps, T_WC) of the estimated keyframes.
+        ref_poses: (timestamps, T_WC) reference camera trajectory.
+        grid: an :class:`OccupancyGrid` to score by IoU.
+    """
+    cfg = prepared.config
+    rng = np.random.default_rng(cfg.seed)
+    res = EvalResult(method=method, produced=points is not None and len(points) > 0)
+    traj_T_ref = traj_T_est = None
+    if est_poses is not None and ref_poses is not None and len(est_poses[0]):
+        T_ref_i, valid = interpolate_poses(ref_poses[0], ref_poses[1], est_poses[0])
+        if valid.any():
+            traj_T_ref, traj_T_est = T_ref_i[valid], est_poses[1][valid]
+
+    S = np.eye(4)
+    if res.produced:
+        pts = np.asarray(points, dtype=np.float64)
+        finite = np.all(np.isfinite(pts), axis=1)
+        pts = pts[finite]
+        cols = None if colors is None else np.asarray(colors)[finite]
+        if len(pts) > cfg.max_points:
+            keep = np.sort(rng.choice(len(pts), cfg.max_points, replace=False))
+            pts = pts[keep]
+            cols = None if cols is None else cols[keep]
+        if alignment == "sim3":
+            if traj_T_est is not None and len(traj_T_est) >= 3:
+                s, R, t = umeyama(traj_T_est[:, :3, 3], traj_T_ref[:, :3, 3], with_scale=True)
+                S[:3, :3], S[:3, 3] = s * R, t
+            else:  # no usable trajectory: start from matching centroids and spreads
+                s = np.sqrt(prepared.object_samples.var(0).sum() / max(pts.var(0).sum(), 1e-12))
+                S[:3, :3] = s * np.eye(3)
+                S[:3, 3] = prepared.object_samples.mean(0) - s * pts.mean(0)
+            sub = pts
+            if len(pts) > cfg.icp_points:
+                sub = pts[rng.choice(len(pts), cfg.icp_points, replace=False)]
+            S = similarity_icp(sub, prepared.tree, prepared.samples, S, cfg.icp_iters, cfg.icp_trim)
+            pts = pts @ S[:3, :3].T + S[:3, 3]
+            scale = float(np.cbrt(np.linalg.det(S[:3, :3])))
+            res.alignment = {"kind": "sim3", "scale": scale, "matrix": S.tolist()}
+        res.points_eval, res.colors_eval = pts, cols
+        res.scene = surface_metrics(pts, prepared.samples, cfg.thresholds, gt_tree=prepared.tree)
+        res.objects_surface = surface_metrics(
+            prepared.object_region(pts), prepared.object_samples, cfg.thresholds
+        )
+        res.sizes = size_table(pts, prepared.gt.objects, cfg.objects)
+    elif prepared.gt.objects:
+        res.sizes = size_table(np.zeros((0, 3)), prepared.gt.objects, cfg.objects)
+    if traj_T_est is not None:
+        if alignment == "sim3":
+            T_al = np.einsum("ij,njk->nik", S, traj_T_est)
+            s = np.cbrt(np.linalg.det(S[:3, :3]))
+            T_al[:, :3, :3] /= s  # keep rotations orthonormal; positions carry the scale
+            res.trajectory, _ = trajectory_errors(T_al, traj_T_ref, alignment="none")
+            res.trajectory.alignment = "sim3"
+            res.trajectory.scale = float(s)
+        else:
+            res.trajectory, _ = trajectory_errors(traj_T_est, traj_T_ref, alignment="none")
+    if grid is not None:
+        res.occupancy_surface = surface_iou(grid, prepared.samples)
+        if prepared.gt.occupancy is not None:
+            res.occupancy_gt = grid_iou(grid, prepared.gt.occupancy)
+    return res
+
+
+def evaluate_run(
+    run: RunOutputs,
+    dataset: Dataset,
+    *,
+    prepared: PreparedGroundTruth | None = None,
+    method: str | None = None,
+    alignment: Literal["none", "sim3"] | None = None,
+    config: EvalConfig | None = None,
+) -> EvalResult:
+    """Evaluate a loaded run directory against ``dataset``'s ground truth.
+
+    ``method`` and ``alignment`` default to what ``run.json`` says (``"method"``,
+    ``"metric": false`` -> sim3 alignment), else ``"sonar-mast3r"`` / ``"none"``.
+    """
+    prepared = prepared or PreparedGroundTruth.from_dataset(dataset, config)
+    info = run.run_info or {}
+    method = method or str(info.get("method", "sonar-mast3r"))
+    if alignment is None:
+        alignment = "sim3" if info.get("metric") is False else "none"
+    est = None
+    if run.keyframe_poses is not None and len(run.keyframe_poses):
+        est = (run.keyframe_times, run.keyframe_poses)
+    res = evaluate_points(
+        run.points,
+        prepared,
+        method=method,
+        colors=run.colors,
+        alignment=alignment,
+        est_poses=est,
+        ref_poses=reference_camera_poses(dataset),
+        grid=run.grid,
+    )
+    res.dataset = dataset_info(dataset)
+    res.run = {"dir": str(run.root), "frame_modes": run.frame_modes}
+    for key in ("backend", "frames_per_second", "fps", "n_keyframes", "totals"):
+        if key in info:
+            res.run[key] = info[key]
+    return res

@@ -1,0 +1,115 @@
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+from sonar_mast3r.errors import DatasetError
+from sonar_mast3r.eval.evaluate import EvalConfig, PreparedGroundTruth, evaluate_run
+from sonar_mast3r.eval.report import write_report
+from sonar_mast3r.eval.rundir import load_run, write_ply_points
+from sonar_mast3r.io.camera import CameraFrame, PinholeCamera
+from sonar_mast3r.io.dataset import Dataset, GroundTruth, OpticalPass
+from sonar_mast3r.io.grid import OccupancyGrid
+from tests.eval.conftest import noisy_samples
+
+CFG = EvalConfig(surface_spacing=0.003, max_points=40_000)
+
+
+def _camera_path(n=12):
+    T = np.tile(np.eye(4), (n, 1, 1))
+    a = np.linspace(0, np.pi, n)
+    T[:, :3, 3] = np.stack([0.2 + 0.4 * np.cos(a), 0.4 * np.sin(a), 0.5 + 0 * a], 1)
+    T[:, :3, :3] = Rotation.from_euler("x", np.full((n, 1), 180.0), degrees=True).as_matrix()
+    return np.arange(n) * 0.5, T
+
+
+def _dataset(gt: GroundTruth, tmp: Path) -> Dataset:
+    t, T = _camera_path()
+    cam = PinholeCamera(8, 6, 5.0, 5.0, 3.5, 2.5)
+    frames = [
+        CameraFrame(np.zeros((6, 8, 3), np.uint8), float(t[i]), T[i], i) for i in range(len(t))
+    ]
+    gt2 = GroundTruth(gt.scene_mesh_path, gt.objects, gt.occupancy, None, T.copy())
+    return Dataset(
+        tmp, "toy", optical=OpticalPass(cam, frames), ground_truth=gt2, metadata={"ntu": 2.61}
+    )
+
+
+def _write_run(d: Path, pts, poses, times, metric=True):
+    d.mkdir(parents=True, exist_ok=True)
+    write_ply_points(d / "reconstruction.ply", pts, np.full((len(pts), 3), 128, np.uint8))
+    q = Rotation.from_matrix(poses[:, :3, :3]).as_quat()
+    lines = [
+        " ".join(f"{v:.9f}" for v in [times[i], *poses[i, :3, 3], *q[i]]) for i in range(len(times))
+    ]
+    (d / "trajectory.tum").write_text("\n".join(lines) + "\n")
+    (d / "run.json").write_text(json.dumps({"method": "toy", "metric": metric}))
+    (d / "frames.jsonl").write_text('{"mode": "init"}\n{"mode": "keyframe"}\n{"mode": "track"}\n')
+
+
+@pytest.fixture(scope="module")
+def prepared(toy_gt):
+    return PreparedGroundTruth(toy_gt, CFG)
+
+
+def test_metric_run_end_to_end(tmp_path, toy_gt, toy_mesh, prepared):
+    ds = _dataset(toy_gt, tmp_path)
+    t, T = _camera_path()
+    pts = noisy_samples(toy_mesh, 80_000, 0.0005)
+    _write_run(tmp_path / "run", pts, T[::2], t[::2])
+    res = evaluate_run(load_run(tmp_path / "run"), ds, prepared=prepared)
+    assert res.method == "toy" and res.produced
+    assert res.scene.fscore["1cm"] > 0.95
+    assert res.trajectory.ate_rmse < 1e-6 and res.trajectory.n_poses == 6
+    assert res.mean_size_error_pct < 3
+    res.write(tmp_path / "run" / "metrics.json")
+    m = json.loads((tmp_path / "run" / "metrics.json").read_text())
+    assert m["schema"] == "sonar-mast3r/metrics/v1"
+    assert m["dataset"]["ntu"] == 2.61 and m["run"]["frame_modes"]["keyframe"] == 1
+    assert m["object_sizes"]["objects"][0]["name"] == "box"
+    rep = write_report(res, toy_gt.objects, tmp_path / "report")
+    text = rep.read_text()
+    assert "Object sizes" in text and "| box |" in text
+    assert (tmp_path / "report" / "recon_views.png").stat().st_size > 10_000
+    assert (tmp_path / "report" / "object_sizes.png").stat().st_size > 5_000
+
+
+def test_similarity_alignment_recovers_unscaled_run(tmp_path, toy_gt, toy_mesh, prepared):
+    ds = _dataset(toy_gt, tmp_path)
+    t, T = _camera_path()
+    # the run lives in an arbitrary frame at 1/3 scale (an optical-only method)
+    S = np.eye(4)
+    S[:3, :3] = (1 / 3) * Rotation.from_rotvec([0.2, -0.1, 0.9]).as_matrix()
+    S[:3, 3] = [1.0, 2.0, -0.5]
+    pts = noisy_samples(toy_mesh, 80_000, 0.0005) @ S[:3, :3].T + S[:3, 3]
+    Te = np.einsum("ij,njk->nik", S, T)
+    Te[:, :3, :3] *= 3
+    # small trajectory error so the ICP refinement has something to do
+    Te[:, :3, 3] += np.random.default_rng(0).normal(0, 0.003, (len(Te), 3))
+    _write_run(tmp_path / "run", pts, Te, t, metric=False)
+    res = evaluate_run(load_run(tmp_path / "run"), ds, prepared=prepared)
+    assert res.alignment["kind"] == "sim3"
+    assert res.alignment["scale"] == pytest.approx(3.0, rel=0.01)
+    assert res.scene.fscore["1cm"] > 0.95
+    assert res.mean_size_error_pct < 3
+    assert res.trajectory.ate_rmse < 0.02
+
+
+def test_no_reconstruction_and_grid_only(tmp_path, toy_gt, prepared):
+    with pytest.raises(DatasetError, match=r"no reconstruction\.ply"):
+        load_run(tmp_path)
+    ds = _dataset(toy_gt, tmp_path)
+    occ = np.zeros((40, 40, 10), bool)
+    occ[10:20, 10:20, 1] = True
+    OccupancyGrid(occ, np.array([-0.4, -0.6, -0.05]), 0.03).save(tmp_path / "occupancy.npz")
+    res = evaluate_run(load_run(tmp_path), ds, prepared=prepared)
+    assert not res.produced and res.occupancy_surface is not None
+    assert 0 < res.occupancy_surface.precision <= 1
+    assert not any(r.detected for r in res.sizes.rows)
+    res.write(tmp_path / "metrics.json")
+    m = json.loads((tmp_path / "metrics.json").read_text())
+    assert m["reconstruction_produced"] is False and m["surface"]["scene"] is None
