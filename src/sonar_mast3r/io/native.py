@@ -206,6 +206,7 @@ def write_native(
     overwrite: bool = False,
     image_format: Literal["png", "jpg"] = "png",
     jpeg_quality: int = 95,
+    compress_depth: bool = False,
     progress: bool = False,
 ) -> Path:
     """Write ``dataset`` as a native dataset folder at ``path`` (format version 1).
@@ -236,6 +237,8 @@ def write_native(
         overwrite: replace an existing folder at ``path`` (only once the new one is complete).
         image_format: ``"png"`` (default, lossless) or ``"jpg"``.
         jpeg_quality: JPEG quality when ``image_format="jpg"``.
+        compress_depth: zlib-compress the depth ``.npz`` files (about 3x smaller, but
+            ~50 ms per 512x384 frame to write); off by default so writing stays fast.
         progress: show rich progress bars.
 
     Returns:
@@ -275,7 +278,7 @@ def write_native(
             meta["acoustic"] = _write_acoustic(dataset.acoustic, tmp, progress)
         if dataset.optical is not None:
             meta["optical"] = _write_optical(
-                dataset.optical, tmp, image_format, jpeg_quality, progress
+                dataset.optical, tmp, image_format, jpeg_quality, compress_depth, progress
             )
         if dataset.ground_truth is not None:
             meta["ground_truth"] = _write_ground_truth(dataset, tmp, target)
@@ -314,7 +317,12 @@ def _write_acoustic(ac: AcousticPass, root: Path, progress: bool) -> dict[str, A
 
 
 def _write_optical(
-    op: OpticalPass, root: Path, image_format: str, quality: int, progress: bool
+    op: OpticalPass,
+    root: Path,
+    image_format: str,
+    quality: int,
+    compress_depth: bool,
+    progress: bool,
 ) -> dict[str, Any]:
     d = root / "optical"
     (d / "images").mkdir(parents=True)
@@ -329,9 +337,8 @@ def _write_optical(
             encode_image(f.image, image_format, quality)
         )
         if f.depth is not None:
-            np.savez_compressed(
-                d / "depth" / f"{k:06d}.npz", depth=np.asarray(f.depth, dtype=np.float32)
-            )
+            save = np.savez_compressed if compress_depth else np.savez
+            save(d / "depth" / f"{k:06d}.npz", depth=np.asarray(f.depth, dtype=np.float32))
 
     parallel_map(write, range(len(op.frames)), progress=progress, description="camera frames")
     return {
