@@ -1,0 +1,83 @@
+"""``sonar-mast3r checkpoint convert|fetch`` (fetch offline: the network is mocked/unreachable)."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import socket
+import urllib.error
+from pathlib import Path
+
+import pytest
+import torch
+import typer
+from safetensors.torch import load_file
+from typer.testing import CliRunner
+
+from sonar_mast3r.cli import checkpoint as cli_checkpoint
+from sonar_mast3r.errors import CheckpointError, ConfigError
+from sonar_mast3r.models.mast3r import read_checkpoint
+from sonar_mast3r.models.mast3r.fetch import download_checkpoint
+
+
+@pytest.fixture
+def app() -> typer.Typer:
+    app = typer.Typer()
+
+    @app.callback()
+    def _root() -> None:
+        """Test root."""
+
+    cli_checkpoint.register(app)
+    return app
+
+
+def test_fetch_offline_fails_cleanly(app, tmp_path, monkeypatch):
+    def offline(*_a, **_k):
+        raise urllib.error.URLError(socket.gaierror(-3, "Temporary failure in name resolution"))
+
+    monkeypatch.setattr("urllib.request.urlopen", offline)
+    out = tmp_path / "w.pth"
+    res = CliRunner().invoke(app, ["checkpoint", "fetch", "--accept-licence", "-o", str(out)])
+    assert isinstance(res.exception, CheckpointError)
+    msg = str(res.exception)
+    assert "offline" in msg and "name resolution" in msg and "curl" in msg
+    assert "CC BY-NC-SA 4.0" in " ".join(
+        res.output.split()
+    )  # the licence is shown before any download
+    assert not out.exists() and not list(tmp_path.iterdir())
+
+
+def test_download_unreachable_server_is_checkpoint_error(tmp_path):
+    # Port 9 on localhost refuses the connection: a real, instant network failure.
+    with pytest.raises(CheckpointError, match="offline"):
+        download_checkpoint(tmp_path / "x.pth", url="http://127.0.0.1:9/x.pth", timeout=2)
+    assert not list(tmp_path.iterdir())
+
+
+def test_fetch_requires_licence_acceptance(app, tmp_path):
+    res = CliRunner().invoke(app, ["checkpoint", "fetch", "-o", str(tmp_path / "w.pth")])
+    assert isinstance(res.exception, ConfigError)
+    assert "licence" in str(res.exception)
+
+
+def test_convert_command(app, tmp_path, shared_dir: Path):
+    root = shared_dir / "fixtures" / "mast3r_tiny"
+    if not root.is_dir():
+        pytest.skip("mast3r_tiny fixture not available")
+    sd = load_file(root / "model.safetensors")
+    src = tmp_path / "tiny.pth"
+    torch.save({"model": sd, "args": argparse.Namespace(model="AsymmetricMASt3R()")}, src)
+    cfg = tmp_path / "cfg.json"
+    cfg.write_text(json.dumps(json.loads((root / "config.json").read_text())))
+    dst = tmp_path / "tiny.safetensors"
+    res = CliRunner().invoke(
+        app, ["checkpoint", "convert", str(src), str(dst), "--config", str(cfg)]
+    )
+    assert res.exit_code == 0, res.output
+    assert len(read_checkpoint(dst).state_dict) == 669
+    # Without --config the tiny weights do not fit the official architecture: clear error.
+    res = CliRunner().invoke(app, ["checkpoint", "convert", str(src), str(tmp_path / "o.st")])
+    assert isinstance(res.exception, CheckpointError)
+    assert "missing" in str(res.exception) or "shape" in str(res.exception)
+    assert not (tmp_path / "o.st").exists()
