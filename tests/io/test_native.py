@@ -144,8 +144,12 @@ def assert_same(a: Dataset, b: Dataset) -> None:
         np.testing.assert_array_equal(fa.image, fb.image)
         np.testing.assert_array_equal(fa.pose, fb.pose)
         assert fa.timestamp == fb.timestamp and fa.index == fb.index
-    assert a.optical.camera == b.optical.camera
-    for fa, fb in zip(a.optical.frames, b.optical.frames, strict=True):
+    assert (a.optical is None) == (b.optical is None)
+    if a.optical is not None:
+        assert a.optical.camera == b.optical.camera
+    for fa, fb in zip(
+        a.optical.frames if a.optical else [], b.optical.frames if b.optical else [], strict=True
+    ):
         np.testing.assert_array_equal(fa.image, fb.image)
         np.testing.assert_array_equal(fa.pose, fb.pose)
         assert fa.timestamp == fb.timestamp and fa.index == fb.index

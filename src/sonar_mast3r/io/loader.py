@@ -57,24 +57,37 @@ def detect_layout(path: str | Path) -> DatasetKind:
     )
 
 
-def load_dataset(path: str | Path, **kwargs: Any) -> Dataset:
+def load_dataset(path: str | Path, *, progress: bool = False, **kwargs: Any) -> Dataset:
     """Load any supported dataset, choosing the reader from the layout (:func:`detect_layout`).
 
-    Keyword arguments go to the reader: :func:`sonar_mast3r.io.native.read_native`,
-    :func:`sonar_mast3r.io.oasis.read_oasis` (e.g. ``max_frames``, ``progress``, ``sidecar``)
-    or ``sonar_mast3r.io.ros.read_recording``.
+    Args:
+        path: dataset folder, its ``meta.json``, or a ROS recording.
+        progress: show a rich progress bar while frames are read.
+        **kwargs: passed to the reader: :func:`sonar_mast3r.io.native.read_native`,
+            :func:`sonar_mast3r.io.oasis.read_oasis` (e.g. ``max_frames``, ``frames``,
+            ``sidecar``, ``load_camera``) or ``sonar_mast3r.io.ros.read_recording``.
     """
     path = Path(path)
     kind = detect_layout(path)
     if kind == "native":
         from sonar_mast3r.io.native import read_native
 
-        return read_native(path.parent if path.is_file() else path, **kwargs)
+        return read_native(path.parent if path.is_file() else path, progress=progress, **kwargs)
     if kind == "oasis":
         from sonar_mast3r.io.oasis import read_oasis
 
-        return read_oasis(path, **kwargs)
-    return _read_ros(path, **kwargs)
+        return read_oasis(path, progress=progress, **kwargs)
+    if not progress:
+        return _read_ros(path, **kwargs)
+    from rich.progress import Progress
+
+    with Progress() as bar:
+        task = bar.add_task("reading recording", total=None)
+        return _read_ros(
+            path,
+            progress=lambda done, total: bar.update(task, completed=done, total=total),
+            **kwargs,
+        )
 
 
 def _read_ros(path: Path, **kwargs: Any) -> Dataset:
