@@ -37,6 +37,12 @@ def detect_layout(path: str | Path) -> DatasetKind:
             return "ros"
         if path.name == NATIVE_META:
             return "native"
+        if path.suffix.lower() == ".oculus":
+            raise DatasetError(
+                path,
+                "an Oculus log has no poses: convert it with `sonar-mast3r import LOG "
+                "--trajectory POSES.tum --out DIR`, then use DIR",
+            )
         raise DatasetError(
             path,
             f"not a dataset: a file must be a ROS recording ({', '.join(ROS_SUFFIXES)}); "
