@@ -1,0 +1,561 @@
+"""Classical dense two-view backend: optical flow + known relative pose -> metric pointmaps.
+
+A checkpoint-free :class:`~sonar_mast3r.models.base.PointmapModel` for CPU-only use, CI and
+the demo (issue 5). For a pair (i, j) with known relative pose ``T_ij`` (the arm's
+kinematics) and shared intrinsics ``K`` it
+
+1. computes dense correspondences with OpenCV's DIS optical flow, forward (i -> j) and
+   backward (j -> i), on downscaled images, then upsamples the flow;
+2. triangulates every pixel of i (and of j) with the known baseline (midpoint method), keeping
+   the point on the pixel's own ray, so ``X_ii`` and ``X_ji`` are metric and ray-consistent;
+3. scores each pixel with a confidence ``C = 1 + c_gain * w`` where ``w in [0, 1]`` is the
+   product of forward-backward consistency, reprojection (epipolar) consistency, triangulation
+   angle and texture SNR: ``C = 1`` (MASt3R's floor) means "no information";
+4. returns fixed, deterministic dense descriptors ``D`` (multi-scale normalised patches, see
+   :func:`dense_descriptors`) and descriptor confidences ``Q = q_max * w_tex`` (texture SNR).
+
+Texture strength is absolute (gray levels per pixel, not relative to the image's contrast),
+so when turbidity washes the texture out, ``C`` and ``Q`` fall to their floors instead of the
+backend returning confident geometry triangulated from noise or a smooth veil.
+Docs: ``docs/stereo.md``.
+
+Conventions: camera frames OpenCV (x right, y down, z forward), integer pixel coordinates are
+pixel centres, ``p_i = T_ij p_j``. Zero baseline (``|t_ij| < min_baseline``, e.g. a frame
+paired with itself): no depth is observable, so ``X`` = pixel rays * ``fallback_depth`` and
+``C = 1`` everywhere (``D``, ``Q`` stay valid: they are per image).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Literal
+
+import cv2
+import numpy as np
+import torch
+import torch.nn.functional as F  # noqa: N812
+import yaml
+from pydantic import BaseModel, ConfigDict, Field, ValidationError
+
+from sonar_mast3r.errors import ConfigError
+from sonar_mast3r.models.base import EncodedImage, PairPrediction, PointmapModel
+from sonar_mast3r.runtime import resolve_device
+
+_DIS_PRESETS = {
+    "ultrafast": cv2.DISOPTICAL_FLOW_PRESET_ULTRAFAST,
+    "fast": cv2.DISOPTICAL_FLOW_PRESET_FAST,
+    "medium": cv2.DISOPTICAL_FLOW_PRESET_MEDIUM,
+}
+# Luma weights (ITU-R BT.601) for the grayscale image that flow and descriptors work on.
+_LUMA = (0.299, 0.587, 0.114)
+
+
+class StereoConfig(BaseModel):
+    """Configuration of the classical stereo backend (defaults: ``configs/stereo.yaml``)."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    flow_preset: Literal["ultrafast", "fast", "medium"] = "fast"
+    """DIS optical-flow preset (OpenCV)."""
+    flow_scale: float = Field(0.5, gt=0.0, le=1.0)
+    """Flow is computed on images resized by this factor, then upsampled."""
+    flow_normalize: bool = True
+    """Stretch each image's 1-99 percentile range to 0..255 before flow (helps faint texture)."""
+    desc_scales: tuple[tuple[float, int], ...] = ((1.0, 1), (2.0, 3), (4.0, 6))
+    """Descriptor scales as (Gaussian sigma [px], sampling dilation [px]); 8 dims per scale."""
+    sigma_fb: float = Field(1.0, gt=0.0)
+    """Forward-backward flow error [px] at which the consistency weight is exp(-1)."""
+    sigma_reproj: float = Field(1.0, gt=0.0)
+    """Reprojection (epipolar) error [px] of the triangulated point at weight exp(-1)."""
+    parallax_deg: float = Field(2.0, gt=0.0)
+    """Triangulation angle [deg] at which the angle weight reaches 1 - exp(-1)."""
+    texture_ref: float = Field(2e-3, gt=0.0)
+    """Texture strength [gray levels (0..1) per pixel] at which the texture weight is 1/2."""
+    texture_window: float = Field(2.0, gt=0.0)
+    """Gaussian sigma [px] of the structure-tensor window."""
+    c_gain: float = Field(9.0, gt=0.0)
+    """C = 1 + c_gain * w, so C lies in [1, 1 + c_gain]."""
+    q_max: float = Field(10.0, gt=0.0)
+    """Q = q_max * w_tex, so Q lies in [0, q_max]."""
+    min_depth: float = Field(0.02, gt=0.0)
+    """Triangulated depths [m] outside [min_depth, max_depth] are invalid (C = 1)."""
+    max_depth: float = Field(10.0, gt=0.0)
+    fallback_depth: float = Field(1.0, gt=0.0)
+    """Depth [m] along the ray given to pixels with no valid triangulation (with C = 1)."""
+    min_baseline: float = Field(1e-4, ge=0.0)
+    """Baselines [m] below this count as zero (no depth observable)."""
+
+    def setup(self, device: torch.device | str | None = "cpu") -> StereoModel:
+        """Build the backend."""
+        return StereoModel(self, device=device)
+
+    @property
+    def desc_dim(self) -> int:
+        """Descriptor dimension d = 8 per scale."""
+        return 8 * len(self.desc_scales)
+
+
+def load_stereo_config(path: str | Path) -> StereoConfig:
+    """Read a :class:`StereoConfig` from a YAML file (keys as the fields; missing = default)."""
+    path = Path(path)
+    try:
+        data = yaml.safe_load(path.read_text()) or {}
+    except (OSError, yaml.YAMLError) as exc:
+        raise ConfigError(f"{path}: cannot read stereo config: {exc}") from exc
+    if not isinstance(data, dict):
+        raise ConfigError(f"{path}: stereo config must be a mapping of option: value")
+    try:
+        return StereoConfig.model_validate(data)
+    except ValidationError as exc:
+        raise ConfigError(f"{path}: invalid stereo config: {exc}") from exc
+
+
+def default_config_path() -> Path:
+    """The packaged preset ``sonar_mast3r/configs/stereo.yaml``."""
+    return Path(__file__).resolve().parents[1] / "configs" / "stereo.yaml"
+
+
+# --------------------------------------------------------------------------------------------
+# Pure functions (torch, batched; any device)
+# --------------------------------------------------------------------------------------------
+
+
+def to_gray(img: torch.Tensor) -> np.ndarray:
+    """(B, 3, H, W) image in [-1, 1] -> (B, H, W) float32 luma in [0, 1] (numpy, CPU)."""
+    w = img.new_tensor(_LUMA).view(1, 3, 1, 1)
+    g = ((img.clamp(-1, 1) + 1) * 0.5 * w).sum(1)
+    return np.ascontiguousarray(g.detach().cpu().numpy(), dtype=np.float32)
+
+
+def _dct3_ac() -> list[tuple[int, int]]:
+    return [(k, m) for k in range(3) for m in range(3) if (k, m) != (0, 0)]
+
+
+def _dct3_rows() -> np.ndarray:
+    """Rows of the orthonormal 3-point DCT-II, (3, 3) float32."""
+    n = np.arange(3)
+    c = np.stack([np.cos(math.pi * (n + 0.5) * k / 3) for k in range(3)])
+    return (c / np.linalg.norm(c, axis=1, keepdims=True)).astype(np.float32)
+
+
+def dense_descriptors(
+    gray: np.ndarray, scales: tuple[tuple[float, int], ...] = ((1.0, 1), (2.0, 3), (4.0, 6))
+) -> np.ndarray:
+    """Fixed multi-scale normalised-patch descriptors, (H, W) gray -> (H, W, 8 * S), unit norm.
+
+    For each scale ``(sigma, r)`` the image is Gaussian-blurred with ``sigma`` and sampled on a
+    3x3 grid with spacing ``r`` around the pixel; the 9 samples, minus their mean, are expressed
+    in the 8 AC functions of the orthonormal 3x3 DCT-II (an isometry of the zero-mean subspace,
+    computed as separable dilated filters) and normalised to unit length. The S blocks are
+    concatenated and divided by sqrt(S), so ``<D_a, D_b>`` is the mean over scales of the
+    zero-mean normalised cross-correlation (NCC) of the two sampled patches: invariant to local
+    brightness and contrast, sharp at the fine scale and smooth at the coarse ones, which the
+    coarse-to-fine descriptor refinement (spec-mast3r-slam section 5.4) needs. Borders are
+    reflected. A patch with no contrast at any scale gets the constant unit vector.
+    """
+    H, W = gray.shape
+    c = _dct3_rows()
+    out = np.empty((8 * len(scales), H, W), np.float32)
+    count = np.zeros((H, W), np.int32)
+    border = cv2.BORDER_REFLECT_101
+    for s, (sigma, r) in enumerate(scales):
+        g = cv2.GaussianBlur(gray, (0, 0), sigma, borderType=border)
+        taps = []
+        for k in range(3):
+            t = np.zeros(2 * r + 1, np.float32)
+            t[::r] = c[k]
+            taps.append(t)
+        hx = [cv2.filter2D(g, -1, t[None, :], borderType=border) for t in taps]
+        blk = out[8 * s : 8 * s + 8]
+        for ch, (k, m) in enumerate(_dct3_ac()):
+            blk[ch] = cv2.filter2D(hx[m], -1, taps[k][:, None], borderType=border)
+        n = np.sqrt(np.einsum("chw,chw->hw", blk, blk))
+        live = n > 1e-6
+        blk *= np.where(live, 1.0 / np.maximum(n, 1e-6), 0.0).astype(np.float32)
+        count += live
+    # Each live block has unit norm, so the total norm is sqrt(number of live blocks).
+    out *= np.where(count > 0, 1.0 / np.sqrt(np.maximum(count, 1)), 0.0).astype(np.float32)
+    out[:, count == 0] = np.float32(1.0 / math.sqrt(len(out)))
+    return np.ascontiguousarray(out.transpose(1, 2, 0))
+
+
+def texture_strength(gray: np.ndarray, window: float = 2.0) -> np.ndarray:
+    """Square root of the structure tensor's smaller eigenvalue, (H, W) -> (H, W).
+
+    Gradients (Scharr / 32: gray levels per pixel) of the image blurred with sigma 1, products
+    averaged over a Gaussian window of sigma ``window``; the smaller eigenvalue is large only
+    where texture pins a match in both directions (corners, blobs), not along a single edge.
+    """
+    border = cv2.BORDER_REFLECT_101
+    g = cv2.GaussianBlur(gray, (0, 0), 1.0, borderType=border)
+    gx = cv2.Scharr(g, cv2.CV_32F, 1, 0, scale=1 / 32, borderType=border)
+    gy = cv2.Scharr(g, cv2.CV_32F, 0, 1, scale=1 / 32, borderType=border)
+    a = cv2.GaussianBlur(gx * gx, (0, 0), window, borderType=border)
+    b = cv2.GaussianBlur(gx * gy, (0, 0), window, borderType=border)
+    c = cv2.GaussianBlur(gy * gy, (0, 0), window, borderType=border)
+    lam = 0.5 * (a + c - np.sqrt((a - c) ** 2 + 4 * b * b))
+    return np.sqrt(np.maximum(lam, 0))
+
+
+def texture_weight(gray: np.ndarray, cfg: StereoConfig, scale: float = 1.0) -> np.ndarray:
+    """Texture weight in [0, 1): ``t^2 / (t^2 + texture_ref^2)``, (H, W) -> (H, W).
+
+    ``t`` = :func:`texture_strength` of an image resized by ``scale`` (window and gradients
+    converted back to full-resolution pixels). The reference is absolute (gray levels per
+    pixel), not relative to the image's contrast: a washed-out image has weak gradients and
+    must not be stretched into confident texture. Sensor noise alone gives ``t`` well below
+    the default reference (see docs/stereo.md).
+    """
+    window = max(0.5, cfg.texture_window * scale)
+    t = texture_strength(gray, window) * scale
+    t2 = t * t
+    return t2 / (t2 + cfg.texture_ref**2)
+
+
+def pixel_rays(K: torch.Tensor, height: int, width: int) -> torch.Tensor:
+    """Unit rays through the pixel centres, (B, 3, 3) intrinsics -> (B, H, W, 3), camera frame."""
+    v, u = torch.meshgrid(
+        torch.arange(height, device=K.device, dtype=K.dtype),
+        torch.arange(width, device=K.device, dtype=K.dtype),
+        indexing="ij",
+    )
+    return rays_from_pixels(K, torch.stack((u, v), -1).expand(K.shape[0], -1, -1, -1))
+
+
+def rays_from_pixels(K: torch.Tensor, uv: torch.Tensor) -> torch.Tensor:
+    """(B, ..., 2) pixels with (B, 3, 3) pinhole intrinsics -> (B, ..., 3) unit rays."""
+    shape = (K.shape[0],) + (1,) * (uv.dim() - 2)
+    fx, fy = K[:, 0, 0].view(shape), K[:, 1, 1].view(shape)
+    cx, cy = K[:, 0, 2].view(shape), K[:, 1, 2].view(shape)
+    d = torch.stack(
+        ((uv[..., 0] - cx) / fx, (uv[..., 1] - cy) / fy, torch.ones_like(uv[..., 0])), -1
+    )
+    return d / d.norm(dim=-1, keepdim=True)
+
+
+def sample_flow(flow: torch.Tensor, uv: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Bilinearly sample (B, H, W, 2) flow at (B, H, W, 2) pixels -> (flow, in-image mask)."""
+    _, H, W, _ = flow.shape
+    gx = (uv[..., 0] + 0.5) * (2.0 / W) - 1.0  # align_corners=False <=> pixel centres
+    gy = (uv[..., 1] + 0.5) * (2.0 / H) - 1.0
+    out = F.grid_sample(
+        flow.permute(0, 3, 1, 2),
+        torch.stack((gx, gy), -1),
+        mode="bilinear",
+        padding_mode="border",
+        align_corners=False,
+    )
+    inside = (uv[..., 0] >= 0) & (uv[..., 0] <= W - 1) & (uv[..., 1] >= 0) & (uv[..., 1] <= H - 1)
+    return out.permute(0, 2, 3, 1), inside
+
+
+def triangulate_midpoint(
+    d_a: torch.Tensor, d_b: torch.Tensor, t_ab: torch.Tensor
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Closest points of two ray bundles: camera a at the origin, camera b at ``t_ab``.
+
+    Args:
+        d_a: (B, H, W, 3) unit rays of camera a (frame a).
+        d_b: (B, H, W, 3) unit rays of the matched pixels of camera b, rotated into frame a.
+        t_ab: (B, 3) centre of camera b in frame a.
+
+    Returns:
+        ``s_a``, ``s_b`` (B, H, W): distances along each ray minimising
+        ``|s_a d_a - (t_ab + s_b d_b)|``; ``cos_par`` (B, H, W): cosine of the ray angle.
+        Parallel rays give non-finite distances (callers mask them by the angle).
+    """
+    t = t_ab.view(-1, 1, 1, 3)
+    b = (d_a * d_b).sum(-1)
+    d = (d_a * t).sum(-1)
+    e = (d_b * t).sum(-1)
+    # |d_a x d_b|^2 = 1 - b^2 without the cancellation of 1 - b^2 at small angles.
+    den = torch.linalg.cross(d_a, d_b).square().sum(-1)
+    s_a = (d - b * e) / den
+    s_b = b * s_a - e
+    return s_a, s_b, b
+
+
+@dataclass
+class PairGeometry:
+    """Per-pixel result of :func:`flow_pointmap` for the pixels of image a (frame a)."""
+
+    X: torch.Tensor
+    """(B, H, W, 3) point on each pixel's ray, metric, frame a (fallback where invalid)."""
+    w: torch.Tensor
+    """(B, H, W) geometric weight in [0, 1] (consistency x reprojection x angle x validity)."""
+    fb_error: torch.Tensor
+    """(B, H, W) forward-backward flow error [full-resolution px]."""
+    reproj_error: torch.Tensor
+    """(B, H, W) reprojection error of the triangulated point in image b [full-res px]."""
+    parallax: torch.Tensor
+    """(B, H, W) triangulation angle [rad]."""
+    valid: torch.Tensor
+    """(B, H, W) bool: triangulated in front of both cameras within the depth range."""
+
+
+def flow_pointmap(
+    flow_ab: torch.Tensor,
+    flow_ba: torch.Tensor,
+    K: torch.Tensor,
+    T_ab: torch.Tensor,
+    cfg: StereoConfig,
+    pixel_scale: float = 1.0,
+) -> PairGeometry:
+    """Triangulate image a's pixels from dense flow and the known relative pose.
+
+    Args:
+        flow_ab: (B, H, W, 2) flow a -> b in pixels (pixel p of a matches p + flow in b).
+        flow_ba: (B, H, W, 2) flow b -> a, for the forward-backward check.
+        K: (B, 3, 3) pinhole intrinsics shared by both images.
+        T_ab: (B, 4, 4) pose of camera b in camera a's frame (``p_a = T_ab p_b``).
+        cfg: thresholds (pixel errors in full-resolution pixels).
+        pixel_scale: size of the flow image relative to the full-resolution image; pixel
+            errors are divided by it so the thresholds keep their full-resolution meaning.
+    """
+    B, H, W, _ = flow_ab.shape
+    dt = flow_ab.dtype
+    K = K.to(dt)
+    R = T_ab[:, :3, :3].to(dt)
+    t = T_ab[:, :3, 3].to(dt)
+    v, u = torch.meshgrid(
+        torch.arange(H, device=flow_ab.device, dtype=dt),
+        torch.arange(W, device=flow_ab.device, dtype=dt),
+        indexing="ij",
+    )
+    p = torch.stack((u, v), -1).expand(B, -1, -1, -1)
+    q = p + flow_ab
+    back, inside = sample_flow(flow_ba, q)
+    fb = (flow_ab + back).norm(dim=-1) / pixel_scale
+
+    d_a = rays_from_pixels(K, p)
+    d_b = torch.einsum("bij,bhwj->bhwi", R, rays_from_pixels(K, q))
+    s_a, s_b, cos_par = triangulate_midpoint(d_a, d_b, t)
+    par = torch.acos(cos_par.clamp(-1.0, 1.0))
+    valid = (
+        inside
+        & (cos_par < math.cos(1e-4))
+        & torch.isfinite(s_a)
+        & (s_a > cfg.min_depth)
+        & (s_a < cfg.max_depth)
+        & (s_b > cfg.min_depth)
+        & (s_b < cfg.max_depth)
+    )
+    depth = torch.where(valid, s_a, torch.full_like(s_a, cfg.fallback_depth))
+    X = d_a * depth.unsqueeze(-1)
+
+    # Reprojection of the on-ray point into image b: a flow vector off the epipolar line
+    # cannot be triangulated exactly and betrays a wrong match.
+    Xb = torch.einsum("bji,bhwj->bhwi", R, X - t.view(B, 1, 1, 3))  # R^T (X - t)
+    zb = Xb[..., 2].clamp_min(1e-6)
+    ub = K[:, 0, 0].view(B, 1, 1) * Xb[..., 0] / zb + K[:, 0, 2].view(B, 1, 1)
+    vb = K[:, 1, 1].view(B, 1, 1) * Xb[..., 1] / zb + K[:, 1, 2].view(B, 1, 1)
+    rep = torch.where(
+        valid,
+        (torch.stack((ub, vb), -1) - q).norm(dim=-1) / pixel_scale,
+        torch.full_like(s_a, float("inf")),
+    )
+
+    w = (
+        torch.exp(-((fb / cfg.sigma_fb) ** 2))
+        * torch.exp(-((rep / cfg.sigma_reproj) ** 2))
+        * (1.0 - torch.exp(-((par / math.radians(cfg.parallax_deg)) ** 2)))
+    )
+    w = torch.where(valid & torch.isfinite(w), w, torch.zeros_like(w))
+    return PairGeometry(X=X, w=w, fb_error=fb, reproj_error=rep, parallax=par, valid=valid)
+
+
+# --------------------------------------------------------------------------------------------
+# The backend
+# --------------------------------------------------------------------------------------------
+
+
+@dataclass
+class StereoFeatures:
+    """Per-image cache of :class:`StereoModel` (opaque to callers)."""
+
+    flow_images: list[np.ndarray]
+    """B uint8 (h, w) grayscale images at the flow resolution."""
+    D: torch.Tensor
+    """(B, H, W, d) unit descriptors."""
+    w_tex: torch.Tensor
+    """(B, H, W) texture SNR weight in [0, 1)."""
+
+
+def scale_intrinsics(K: torch.Tensor, sx: float, sy: float) -> torch.Tensor:
+    """(B, 3, 3) intrinsics for images resized by (sx, sy), pixel-centre aware."""
+    K = K.clone()
+    K[:, 0, 0] *= sx
+    K[:, 1, 1] *= sy
+    K[:, 0, 2] = (K[:, 0, 2] + 0.5) * sx - 0.5
+    K[:, 1, 2] = (K[:, 1, 2] + 0.5) * sy - 0.5
+    return K
+
+
+def _upsample(x: torch.Tensor, H: int, W: int) -> torch.Tensor:
+    """(B, h, w) -> (B, H, W) bilinear, pixel-centre aligned."""
+    if x.shape[-2:] == (H, W):
+        return x
+    return F.interpolate(x.unsqueeze(1), size=(H, W), mode="bilinear", align_corners=False)[:, 0]
+
+
+def _filled_depth(geo: PairGeometry, fallback: float) -> torch.Tensor:
+    """Ray depth (B, h, w) with invalid pixels set to the image's median valid depth."""
+    depth = geo.X.norm(dim=-1)
+    out = []
+    for d, v in zip(depth, geo.valid, strict=True):
+        fill = d[v].median() if bool(v.any()) else d.new_tensor(fallback)
+        out.append(torch.where(v, d, fill))
+    return torch.stack(out)
+
+
+class StereoModel(PointmapModel):
+    """Dense optical flow + known pose -> metric pointmaps (issue 5). See the module docstring.
+
+    ``K`` (B, 3, 3) are the pinhole intrinsics of the preprocessed images (both images of a pair
+    share them); ``T_ij`` (B, 4, 4) is required. Image filtering and flow run on the CPU with
+    OpenCV (in :meth:`encode`, cached per image); triangulation and confidences run in torch on
+    ``device``; outputs are on ``device``.
+
+    Geometry is computed at the flow resolution (``flow_scale``) and upsampled bilinearly; the
+    points stay exactly on the full-resolution pixel rays.
+    """
+
+    name = "stereo"
+    needs_pose = True
+
+    def __init__(
+        self, config: StereoConfig | None = None, device: torch.device | str | None = "cpu"
+    ) -> None:
+        super().__init__(resolve_device(device))
+        self.config = config or StereoConfig()
+        self.desc_dim = self.config.desc_dim
+        self._dis = None
+
+    def _flow_engine(self):
+        # One DIS instance per model: reusing it avoids rebuilding its buffers for every pair.
+        if self._dis is None:
+            self._dis = cv2.DISOpticalFlow_create(_DIS_PRESETS[self.config.flow_preset])
+        return self._dis
+
+    def _flow_size(self, H: int, W: int) -> tuple[int, int]:
+        s = self.config.flow_scale
+        return max(8, round(H * s)), max(8, round(W * s))
+
+    def encode(self, img: torch.Tensor) -> EncodedImage:
+        """Flow images, descriptors ``D`` and texture weights of (B, 3, H, W) images in [-1, 1]."""
+        if img.dim() != 4 or img.shape[1] != 3:
+            raise ValueError(f"expected images (B, 3, H, W), got {tuple(img.shape)}")
+        cfg = self.config
+        gray = to_gray(img)
+        _, H, W = gray.shape
+        h, w = self._flow_size(H, W)
+        flow_images, D, w_tex = [], [], []
+        for g in gray:
+            small = g if (h, w) == (H, W) else cv2.resize(g, (w, h), interpolation=cv2.INTER_AREA)
+            f = small
+            if cfg.flow_normalize:
+                lo, hi = np.percentile(small, (1, 99))
+                f = (small - lo) / max(hi - lo, 1e-3)
+            flow_images.append(np.clip(f * 255.0 + 0.5, 0, 255).astype(np.uint8))
+            D.append(dense_descriptors(g, cfg.desc_scales))
+            wt = texture_weight(small, cfg, w / W)
+            w_tex.append(
+                cv2.resize(wt, (W, H), interpolation=cv2.INTER_LINEAR)
+                if wt.shape != g.shape
+                else wt
+            )
+        feats = StereoFeatures(
+            flow_images=flow_images,
+            D=torch.from_numpy(np.stack(D)).to(self.device),
+            w_tex=torch.from_numpy(np.stack(w_tex)).to(self.device),
+        )
+        return EncodedImage(image=img, features=feats)
+
+    def _flows(self, a: list[np.ndarray], b: list[np.ndarray]) -> torch.Tensor:
+        """DIS flow a -> b at the flow resolution, (B, h, w, 2)."""
+        dis = self._flow_engine()
+        return torch.from_numpy(
+            np.stack([dis.calc(ia, ib, None) for ia, ib in zip(a, b, strict=True)])
+        ).to(self.device)
+
+    def predict_encoded(
+        self,
+        enc_i: EncodedImage,
+        enc_j: EncodedImage,
+        T_ij: torch.Tensor | None = None,
+        K: torch.Tensor | None = None,
+    ) -> PairPrediction:
+        """Pointmaps of the pair in frame i; ``T_ij`` and ``K`` are required."""
+        fi: StereoFeatures = enc_i.features
+        fj: StereoFeatures = enc_j.features
+        if not isinstance(fi, StereoFeatures) or not isinstance(fj, StereoFeatures):
+            raise TypeError("StereoModel.predict_encoded needs encodings from StereoModel.encode")
+        B, H, W, _ = fi.D.shape
+        if fj.D.shape[:3] != (B, H, W):
+            raise ValueError(
+                f"image sizes differ: {tuple(fi.D.shape[:3])} vs {tuple(fj.D.shape[:3])}"
+            )
+        T_ij, K = self._check_pose(T_ij, K, B)
+        cfg = self.config
+        dev = self.device
+        h, w = self._flow_size(H, W)
+
+        moving = (T_ij[:, :3, 3].norm(dim=-1) >= cfg.min_baseline).tolist()
+        depth_i = torch.full((B, H, W), cfg.fallback_depth, device=dev)
+        depth_j = torch.full((B, H, W), cfg.fallback_depth, device=dev)
+        w_i = torch.zeros(B, H, W, device=dev)
+        w_j = torch.zeros(B, H, W, device=dev)
+        idx = [b for b in range(B) if moving[b]]
+        if idx:
+            sel = torch.tensor(idx, device=dev)
+            fwd = self._flows([fi.flow_images[b] for b in idx], [fj.flow_images[b] for b in idx])
+            bwd = self._flows([fj.flow_images[b] for b in idx], [fi.flow_images[b] for b in idx])
+            T_sel = T_ij[sel]
+            K_small = scale_intrinsics(K[sel], w / W, h / H)
+            gi = flow_pointmap(fwd, bwd, K_small, T_sel, cfg, w / W)
+            gj = flow_pointmap(bwd, fwd, K_small, torch.linalg.inv(T_sel), cfg, w / W)
+            depth_i[sel] = _upsample(_filled_depth(gi, cfg.fallback_depth), H, W)
+            depth_j[sel] = _upsample(_filled_depth(gj, cfg.fallback_depth), H, W)
+            w_i[sel] = _upsample(gi.w, H, W)
+            w_j[sel] = _upsample(gj.w, H, W)
+        rays = pixel_rays(K.to(torch.float32), H, W)
+        X_ii = rays * depth_i.unsqueeze(-1)
+        # Points of image j, triangulated in frame j, expressed in frame i.
+        R = T_ij[:, :3, :3].to(torch.float32)
+        t = T_ij[:, :3, 3].to(torch.float32)
+        X_ji = (
+            torch.bmm((rays * depth_j.unsqueeze(-1)).view(B, -1, 3), R.transpose(1, 2))
+            + t.view(B, 1, 3)
+        ).view(B, H, W, 3)
+        return PairPrediction(
+            X_ii=X_ii,
+            X_ji=X_ji,
+            C_i=1.0 + cfg.c_gain * w_i * fi.w_tex,
+            C_j=1.0 + cfg.c_gain * w_j * fj.w_tex,
+            D_i=fi.D,
+            D_j=fj.D,
+            Q_i=cfg.q_max * fi.w_tex,
+            Q_j=cfg.q_max * fj.w_tex,
+        )
+
+    def _check_pose(
+        self, T_ij: torch.Tensor | None, K: torch.Tensor | None, B: int
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        if T_ij is None or K is None:
+            raise ValueError("the stereo backend needs the relative pose T_ij and intrinsics K")
+        T_ij = torch.as_tensor(T_ij).to(self.device, torch.float64)
+        K = torch.as_tensor(K).to(self.device, torch.float64)
+        if T_ij.dim() == 2:
+            T_ij = T_ij.expand(B, 4, 4)
+        if K.dim() == 2:
+            K = K.expand(B, 3, 3)
+        if T_ij.shape != (B, 4, 4) or K.shape != (B, 3, 3):
+            raise ValueError(
+                f"expected T_ij (B, 4, 4) and K (B, 3, 3) with B={B}, got "
+                f"{tuple(T_ij.shape)} and {tuple(K.shape)}"
+            )
+        if not (torch.isfinite(T_ij).all() and torch.isfinite(K).all()):
+            raise ValueError("T_ij and K must be finite")
+        return T_ij, K
