@@ -126,7 +126,13 @@ def make_dataset(
         optical=OpticalPass(cam, frames),
         calibration=Calibration(T_wrist_sonar=_rigid(rng), T_wrist_camera=None),
         ground_truth=gt,
-        metadata={"ntu": 12.39, "seed": 1234, "source": "unit-test", "nested": {"a": [1, 2]}},
+        metadata={
+            "ntu": 12.39,
+            "seed": 1234,
+            "source": "unit-test",
+            "nested": {"a": [1, 2]},
+            "vis": math.inf,
+        },
     )
 
 

@@ -476,7 +476,7 @@ def _calibration_meta(calib: Calibration, target: Path) -> dict[str, Any]:
 
 def _plain_json(obj: Any, target: Path) -> Any:
     try:
-        text = json.dumps(obj, default=_json_default, allow_nan=False)
+        text = json.dumps(obj, default=_json_default)
     except (TypeError, ValueError) as exc:
         raise DatasetError(target, f"metadata is not JSON-serialisable: {exc}") from None
     return json.loads(text)
