@@ -8,6 +8,8 @@ import pickle
 from pathlib import Path
 
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from sonar_mast3r.errors import DatasetError, UnsafePickleError
 from sonar_mast3r.io.safe_pickle import PlainUnpickler, load_plain_pickle, loads_plain_pickle
@@ -81,3 +83,16 @@ def test_truncated_and_missing_files(tmp_path):
     g.write_bytes(b"\x00\x01garbage")
     with pytest.raises(DatasetError):
         load_plain_pickle(g)
+
+
+@settings(max_examples=150, deadline=None)
+@given(st.binary(max_size=200), st.integers(0, 60))
+def test_arbitrary_bytes_only_raise_typed_errors(noise, cut):
+    # Random bytes and corrupted valid pickles either load as plain data or raise DatasetError.
+    base = pickle.dumps([[0.5, 1, None], (2.0,)], protocol=4)
+    for data in (noise, base[:cut] + noise, base[: len(base) - cut]):
+        try:
+            out = loads_plain_pickle(data)
+        except DatasetError:
+            continue
+        assert isinstance(out, list | tuple | int | float | bool | type(None))
