@@ -1,0 +1,233 @@
+"""``sonar-mast3r import``: ROS bags and Oculus logs -> native dataset folder."""
+
+from __future__ import annotations
+
+import warnings
+from pathlib import Path
+from typing import Any
+
+import typer
+
+from sonar_mast3r.errors import RecordingError
+
+
+def register(app: typer.Typer) -> None:
+    """Add the ``import`` command to ``app``."""
+    app.command("import")(import_recording)
+
+
+def import_recording(
+    source: Path = typer.Argument(
+        ...,
+        help="ROS 1 .bag, ROS 2 .db3 / .mcap file or rosbag2 folder, or an Oculus .oculus log.",
+    ),
+    out: Path | None = typer.Option(
+        None, "--out", "-o", help="Native dataset folder to write (required unless --list)."
+    ),
+    list_topics: bool = typer.Option(
+        False, "--list", help="Only list the recording's topics and what would be imported."
+    ),
+    sonar_topic: str | None = typer.Option(None, help="Sonar topic (default: auto-detect)."),
+    camera_topic: str | None = typer.Option(None, help="Camera image topic (default: auto)."),
+    camera_info_topic: str | None = typer.Option(
+        None, help="CameraInfo topic (default: the camera topic's sibling camera_info)."
+    ),
+    base_frame: str | None = typer.Option(
+        None, help="TF frame used as the world (default: root of the sensors' TF tree)."
+    ),
+    sonar_frame: str | None = typer.Option(None, help="Sonar TF frame (default: header)."),
+    camera_frame: str | None = typer.Option(None, help="Camera TF frame (default: header)."),
+    wrist_frame: str | None = typer.Option(
+        None, help="TF frame of the wrist: store sensor-to-wrist extrinsics in the dataset."
+    ),
+    sonar_axes: str = typer.Option(
+        "auto", help="Axes of the sonar TF frame: auto, projected, frd or flu."
+    ),
+    camera_axes: str = typer.Option(
+        "optical", help="Axes of the camera TF frame: optical (x right, y down) or body."
+    ),
+    sonar_offset: float = typer.Option(0.0, help="Seconds added to sonar times (clock offset)."),
+    camera_offset: float = typer.Option(0.0, help="Seconds added to camera times."),
+    max_tf_gap: float = typer.Option(
+        1.0, help="Longest TF dropout (s) interpolated across; frames in longer gaps are skipped."
+    ),
+    receive_time: bool = typer.Option(
+        False, "--receive-time", help="Use the bag's receive times instead of header stamps."
+    ),
+    elevation_aperture: float = typer.Option(
+        20.0, help="Sonar vertical aperture in degrees (recordings do not carry it)."
+    ),
+    sonar_image_order: str = typer.Option(
+        "range_major", help="acoustic_msgs/SonarImage intensity order: range_major or beam_major."
+    ),
+    ignore_distortion: bool = typer.Option(
+        False,
+        "--ignore-distortion",
+        help="Do not undistort plumb_bob images (drops the coefficients: geometry is then off).",
+    ),
+    no_sonar: bool = typer.Option(False, "--no-sonar", help="Do not import the sonar."),
+    no_camera: bool = typer.Option(False, "--no-camera", help="Do not import the camera."),
+    stride: int = typer.Option(1, min=1, help="Keep every N-th sensor message."),
+    max_frames: int | None = typer.Option(None, min=1, help="Keep at most N frames per sensor."),
+    trajectory: Path | None = typer.Option(
+        None, help="Oculus logs: TUM file of sonar-to-world poses on the log's clock."
+    ),
+    identity_poses: bool = typer.Option(
+        False, "--identity-poses", help="Oculus logs: no trajectory, write identity poses."
+    ),
+    jpg: bool = typer.Option(False, "--jpg", help="Store camera images as JPEG (lossy)."),
+    overwrite: bool = typer.Option(False, "--overwrite", help="Replace an existing --out."),
+) -> None:
+    """Import a recording into a native dataset folder.
+
+    Reads SOURCE: a ROS 1 bag, a ROS 2 bag (SQLite .db3 or MCAP .mcap, file or folder) with
+    sonar (marine_acoustic_msgs/ProjectedSonarImage, acoustic_msgs/SonarImage or Oculus pings
+    in apl_msgs/RawData), camera (sensor_msgs/Image or CompressedImage + CameraInfo) and TF
+    topics; or a Blueprint .oculus log (v1 binary or v2 SQLite) with a --trajectory. Sensor
+    poses are composed from TF and interpolated to each frame's time; frames without a
+    trustworthy pose are skipped and counted. Writes the native dataset at --out (meta.json,
+    acoustic/, optical/) and prints what was imported, skipped and where the streams have gaps.
+    """
+    from rich.console import Console
+
+    console = Console(stderr=True)
+    suffix = source.suffix.lower()
+    if list_topics:
+        _list(source, console)
+        return
+    if out is None:
+        raise RecordingError("--out DATASET is required (or use --list to inspect SOURCE)")
+    from sonar_mast3r.io.sync import SyncConfig
+
+    sync = SyncConfig(sonar_offset=sonar_offset, camera_offset=camera_offset, max_tf_gap=max_tf_gap)
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        if suffix == ".oculus":
+            import math
+
+            from sonar_mast3r.io.oculus import read_oculus
+
+            dataset = read_oculus(
+                source,
+                trajectory=trajectory,
+                identity_poses=identity_poses,
+                time_offset=sonar_offset,
+                max_gap=max_tf_gap,
+                elevation_aperture=math.radians(elevation_aperture),
+                max_frames=max_frames,
+                stride=stride,
+            )
+        else:
+            from sonar_mast3r.io.ros import RosImportConfig, read_recording
+
+            try:
+                cfg = RosImportConfig(
+                    sonar_topic=sonar_topic,
+                    camera_topic=camera_topic,
+                    camera_info_topic=camera_info_topic,
+                    base_frame=base_frame,
+                    sonar_frame=sonar_frame,
+                    camera_frame=camera_frame,
+                    wrist_frame=wrist_frame,
+                    sonar_axes=sonar_axes,
+                    camera_axes=camera_axes,
+                    sonar_image_order=sonar_image_order,
+                    distortion="ignore" if ignore_distortion else "undistort",
+                    use_header_stamp=not receive_time,
+                    elevation_aperture_deg=elevation_aperture,
+                    sync=sync,
+                    skip_sonar=no_sonar,
+                    skip_camera=no_camera,
+                    stride=stride,
+                    max_frames=max_frames,
+                )
+            except ValueError as exc:
+                from sonar_mast3r.errors import ConfigError
+
+                raise ConfigError(f"invalid import option: {exc}") from None
+            dataset = _read_with_progress(read_recording, source, cfg)
+    for w in caught:
+        console.print(f"[yellow]warning:[/] {w.message}", highlight=False)
+    from sonar_mast3r.io.native import write_native
+
+    write_native(
+        dataset, out, overwrite=overwrite, image_format="jpg" if jpg else "png", progress=True
+    )
+    _summary(dataset, out, console)
+
+
+def _read_with_progress(read_recording, source: Path, cfg) -> Any:
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TimeRemainingColumn
+
+    with Progress(
+        "[progress.description]{task.description}",
+        BarColumn(),
+        MofNCompleteColumn(),
+        TimeRemainingColumn(),
+        transient=True,
+    ) as bar:
+        task = bar.add_task(f"reading {source.name}", total=None)
+
+        def update(done: int, total: int) -> None:
+            bar.update(task, completed=done, total=total)
+
+        return read_recording(source, cfg, progress=update)
+
+
+def _list(source: Path, console) -> None:
+    from rich.table import Table
+
+    if source.suffix.lower() == ".oculus":
+        from sonar_mast3r.io.oculus import read_oculus_log
+
+        log = read_oculus_log(source)
+        p = log.pings[0]
+        console.print(
+            f"{source}: Oculus log v{log.version}, {len(log.pings)} ping(s), "
+            f"{p.n_beams} beams x {p.n_ranges} ranges, {p.range_resolution * p.n_ranges:.2f} m, "
+            f"t = [{log.times.min():.3f}, {log.times.max():.3f}]",
+            highlight=False,
+        )
+        return
+    from sonar_mast3r.io.ros import inspect_recording
+
+    info = inspect_recording(source)
+    table = Table(title=f"{source} ({info.storage}, ROS {info.ros_version})")
+    for col in ("topic", "type", "messages"):
+        table.add_column(col)
+    for t in info.topics:
+        table.add_row(t.topic, t.msgtype, str(t.count))
+    console.print(table)
+
+
+def _summary(dataset, out: Path, console) -> None:
+    rep = dataset.metadata.get("import", {})
+    lines = [f"wrote {out}"]
+    if dataset.acoustic is not None:
+        g = dataset.acoustic.geometry
+        lines.append(
+            f"  sonar : {len(dataset.acoustic.frames)} frame(s), {g.n_beams} beams x "
+            f"{g.n_ranges} ranges, max range {g.max_range:.2f} m"
+        )
+    if dataset.optical is not None:
+        c = dataset.optical.camera
+        lines.append(
+            f"  camera: {len(dataset.optical.frames)} frame(s), {c.model} {c.width}x{c.height}"
+        )
+    for key in ("sonar", "camera"):
+        r = rep.get(key)
+        if isinstance(r, dict):
+            skipped = {
+                k: r[k]
+                for k in ("outside_tf", "non_monotonic", "corrupt", "geometry_changed")
+                if r.get(k)
+            }
+            if skipped:
+                lines.append(f"  {key} skipped: {skipped}")
+            if r.get("gaps"):
+                gaps = ", ".join(f"[{a:.3f}, {b:.3f}]" for a, b in r["gaps"][:5])
+                more = f" (+{len(r['gaps']) - 5} more)" if len(r["gaps"]) > 5 else ""
+                lines.append(f"  {key} gaps: {gaps}{more}")
+    if rep.get("gaps"):
+        lines.append(f"  gaps: {len(rep['gaps'])}")
+    console.print("\n".join(lines), highlight=False)
