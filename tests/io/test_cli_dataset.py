@@ -67,3 +67,14 @@ def test_tank_to_native_round_trip(oasis_tank, tmp_path, app):
     assert s["layout"] == "oasis" and s["acoustic"]["frames"] == 2
     assert s["metadata"]["sonar_frames_total"] == 1223
     np.testing.assert_allclose(s["optical"]["camera"]["size"], [1600, 1200])
+
+
+def test_convert_native_subset(tmp_path, app):
+    root = write_native(make_dataset(tmp_path), tmp_path / "native")
+    out = tmp_path / "small"
+    res = CliRunner().invoke(app, ["convert", str(root), "--out", str(out), "--max-frames", "2"])
+    assert res.exit_code == 0, res.output
+    small = read_native(out)
+    assert len(small.acoustic.frames) == 2 and small.metadata["ntu"] == 12.39
+    res = CliRunner().invoke(app, ["convert", str(root), "--out", str(out)])
+    assert isinstance(res.exception, DatasetError) and "already exists" in str(res.exception)

@@ -409,3 +409,14 @@ def test_geometry_radians_preserved(tmp_path):
     ds = make_dataset(tmp_path)
     back = read_native(write_native(ds, tmp_path / "n"))
     assert back.acoustic.geometry.azimuth_fov == math.radians(130.0)
+
+
+def test_max_frames(tmp_path):
+    ds = make_dataset(tmp_path)
+    root = write_native(ds, tmp_path / "n")
+    part = read_native(root, max_frames=2)
+    assert len(part.acoustic.frames) == 2 and len(part.optical.frames) == 2
+    np.testing.assert_array_equal(part.acoustic.frames[1].image, ds.acoustic.frames[1].image)
+    if HAS_GT_POSES:
+        assert part.ground_truth.sonar_poses.shape == (2, 4, 4)
+    assert len(read_native(root, max_frames=0).acoustic.frames) == 0

@@ -1,4 +1,4 @@
-"""``sonar-mast3r info`` and ``sonar-mast3r validate``: look into and check a dataset."""
+"""``sonar-mast3r info`` / ``validate`` / ``convert``: look into, check and convert datasets."""
 
 from __future__ import annotations
 
@@ -14,16 +14,17 @@ _DATASET_HELP = (
 
 
 def register(app: typer.Typer) -> None:
-    """Add the ``info`` and ``validate`` commands to ``app``."""
+    """Add the ``info``, ``validate`` and ``convert`` commands to ``app``."""
     app.command("info")(info)
     app.command("validate")(validate)
+    app.command("convert")(convert)
 
 
 def info(
     dataset: Path = typer.Argument(..., help=_DATASET_HELP),
     as_json: bool = typer.Option(False, "--json", help="Print the summary as JSON to stdout."),
     max_frames: int | None = typer.Option(
-        None, min=0, help="OASIS folders: read only the first N sonar frames (faster)."
+        None, min=0, help="Native and OASIS datasets: read only the first N frames of each pass."
     ),
 ) -> None:
     """Summarise a dataset: passes, frame counts, sonar geometry, camera model, time span,
@@ -38,7 +39,7 @@ def info(
 
     layout = detect_layout(dataset)
     kwargs: dict[str, Any] = {}
-    if max_frames is not None and layout == "oasis":
+    if max_frames is not None and layout in ("oasis", "native"):
         kwargs["max_frames"] = max_frames
     ds = load_dataset(dataset, progress=not as_json, **kwargs)
     summary = summarize(ds, layout)
@@ -83,6 +84,40 @@ def validate(
     )
     if warnings and strict:
         raise typer.Exit(1)
+
+
+def convert(
+    dataset: Path = typer.Argument(..., help=_DATASET_HELP),
+    out: Path = typer.Option(..., "--out", "-o", help="Native dataset folder to write."),
+    overwrite: bool = typer.Option(False, "--overwrite", help="Replace an existing --out."),
+    jpg: bool = typer.Option(False, "--jpg", help="Store camera images as JPEG (lossy)."),
+    max_frames: int | None = typer.Option(
+        None, min=0, help="Native and OASIS datasets: keep only the first N frames of each pass."
+    ),
+) -> None:
+    """Convert a dataset of any supported layout (e.g. an OASIS folder) to the native format.
+
+    Reads DATASET; writes the native dataset folder --out (meta.json, acoustic/, optical/,
+    gt/; see docs/dataset-format.md), atomically. ROS recordings have more options in
+    `sonar-mast3r import`.
+    """
+    from rich.console import Console
+
+    from sonar_mast3r.io.loader import detect_layout, load_dataset
+    from sonar_mast3r.io.native import write_native
+
+    layout = detect_layout(dataset)
+    kwargs: dict[str, Any] = {}
+    if max_frames is not None and layout in ("oasis", "native"):
+        kwargs["max_frames"] = max_frames
+    ds = load_dataset(dataset, progress=True, **kwargs)
+    write_native(ds, out, overwrite=overwrite, image_format="jpg" if jpg else "png", progress=True)
+    n_s = len(ds.acoustic.frames) if ds.acoustic else 0
+    n_c = len(ds.optical.frames) if ds.optical else 0
+    Console().print(
+        f"wrote {out}: {n_s} sonar frames, {n_c} camera frames (from {layout} {dataset})",
+        highlight=False,
+    )
 
 
 def _print_summary(console: Any, s: dict[str, Any]) -> None:

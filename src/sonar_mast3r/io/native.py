@@ -43,7 +43,7 @@ from typing import Annotated, Any, Literal
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
-from sonar_mast3r.errors import DatasetError
+from sonar_mast3r.errors import ConfigError, DatasetError
 from sonar_mast3r.io.atomic import _json_default
 from sonar_mast3r.io.camera import CameraFrame, CameraModel, FisheyeCamera, PinholeCamera
 from sonar_mast3r.io.dataset import (
@@ -614,7 +614,9 @@ def read_meta(path: str | Path) -> DatasetMeta:
         raise DatasetError(mfile, f"invalid metadata: {_pydantic_problems(exc)}") from None
 
 
-def read_native(path: str | Path, *, progress: bool = False) -> Dataset:
+def read_native(
+    path: str | Path, *, max_frames: int | None = None, progress: bool = False
+) -> Dataset:
     """Read and validate a native dataset folder written by :func:`write_native`.
 
     Every file is checked: ``meta.json`` (format, version, schema), pose CSVs (header, row
@@ -624,13 +626,21 @@ def read_native(path: str | Path, *, progress: bool = False) -> Dataset:
     files (present; objects schema and orthonormal rotations; occupancy via
     :meth:`OccupancyGrid.load`). Meshes are checked for presence only; they are not parsed.
 
+    ``max_frames`` loads only the first N frames of each pass (pose files and ground-truth
+    poses are still checked completely, then cut to match).
+
     Returns a :class:`Dataset` whose ``root`` is ``path``; ground-truth mesh paths point into
     the folder. Raises :class:`DatasetError` / :class:`PoseError` naming the file and problem.
     """
     root = Path(path)
+    if max_frames is not None and max_frames < 0:
+        raise ConfigError(f"max_frames must be >= 0, got {max_frames}")
     meta = read_meta(root)
-    acoustic = _read_acoustic(root, meta.acoustic, progress) if meta.acoustic else None
-    optical = _read_optical(root, meta.optical, progress) if meta.optical else None
+    acoustic = optical = None
+    if meta.acoustic is not None:
+        acoustic = _read_acoustic(root, meta.acoustic, progress, max_frames)
+    if meta.optical is not None:
+        optical = _read_optical(root, meta.optical, progress, max_frames)
     calib = Calibration(
         **{
             key: None
@@ -640,9 +650,7 @@ def read_native(path: str | Path, *, progress: bool = False) -> Dataset:
         }
     )
     gt = (
-        _read_ground_truth(root, meta.ground_truth, acoustic, optical)
-        if meta.ground_truth is not None
-        else None
+        _read_ground_truth(root, meta, acoustic, optical) if meta.ground_truth is not None else None
     )
     metadata = dict(meta.metadata)
     return Dataset(
@@ -656,7 +664,9 @@ def read_native(path: str | Path, *, progress: bool = False) -> Dataset:
     )
 
 
-def _read_acoustic(root: Path, m: AcousticMeta, progress: bool) -> AcousticPass:
+def _read_acoustic(
+    root: Path, m: AcousticMeta, progress: bool, max_frames: int | None
+) -> AcousticPass:
     d = root / "acoustic"
     gm = m.geometry
     tables_file = d / "tables.npz"
@@ -691,7 +701,8 @@ def _read_acoustic(root: Path, m: AcousticMeta, progress: bool) -> AcousticPass:
         _check_sonar_image(img, shape, m.image_dtype, f)
         return img
 
-    images = parallel_map(load, range(m.n_frames), progress=progress, description="sonar frames")
+    n = m.n_frames if max_frames is None else min(max_frames, m.n_frames)
+    images = parallel_map(load, range(n), progress=progress, description="sonar frames")
     frames = [
         SonarFrame(image=img, timestamp=float(t[k]), pose=poses[k], index=int(idx[k]))
         for k, img in enumerate(images)
@@ -699,7 +710,9 @@ def _read_acoustic(root: Path, m: AcousticMeta, progress: bool) -> AcousticPass:
     return AcousticPass(geometry=geometry, frames=frames)
 
 
-def _read_optical(root: Path, m: OpticalMeta, progress: bool) -> OpticalPass:
+def _read_optical(
+    root: Path, m: OpticalMeta, progress: bool, max_frames: int | None
+) -> OpticalPass:
     d = root / "optical"
     c = m.camera
     camera: CameraModel
@@ -725,7 +738,8 @@ def _read_optical(root: Path, m: OpticalMeta, progress: bool) -> OpticalPass:
             depth = depth.astype(np.float32, copy=False)
         return img, depth
 
-    loaded = parallel_map(load, range(m.n_frames), progress=progress, description="camera frames")
+    n = m.n_frames if max_frames is None else min(max_frames, m.n_frames)
+    loaded = parallel_map(load, range(n), progress=progress, description="camera frames")
     frames = [
         CameraFrame(image=img, timestamp=float(t[k]), pose=poses[k], index=int(idx[k]), depth=dep)
         for k, (img, dep) in enumerate(loaded)
@@ -734,8 +748,10 @@ def _read_optical(root: Path, m: OpticalMeta, progress: bool) -> OpticalPass:
 
 
 def _read_ground_truth(
-    root: Path, m: GroundTruthMeta, acoustic: AcousticPass | None, optical: OpticalPass | None
+    root: Path, meta: DatasetMeta, acoustic: AcousticPass | None, optical: OpticalPass | None
 ) -> GroundTruth:
+    m = meta.ground_truth
+    assert m is not None
     kwargs: dict[str, Any] = {}
     if m.scene_mesh is not None:
         kwargs["scene_mesh_path"] = _existing(root, m.scene_mesh)
@@ -744,16 +760,17 @@ def _read_ground_truth(
     if m.occupancy is not None:
         kwargs["occupancy"] = OccupancyGrid.load(_existing(root, m.occupancy))
     gt_fields = {f.name for f in dataclasses.fields(GroundTruth)}
-    for key, attr, pass_ in (
-        ("acoustic_poses", "sonar_poses", acoustic),
-        ("optical_poses", "camera_poses", optical),
+    for key, attr, pass_, pmeta in (
+        ("acoustic_poses", "sonar_poses", acoustic, meta.acoustic),
+        ("optical_poses", "camera_poses", optical, meta.optical),
     ):
         rel = getattr(m, key)
         if rel is None:
             continue
-        if pass_ is None:
+        if pass_ is None or pmeta is None:
             raise DatasetError(root / META_FILE, f"ground_truth.{key} given without that pass")
-        _, _, poses = read_pose_csv(_existing(root, rel), len(pass_.frames))
+        _, _, poses = read_pose_csv(_existing(root, rel), pmeta.n_frames)
+        poses = poses[: len(pass_.frames)]
         if attr in gt_fields:  # older GroundTruth without true poses: skip them
             kwargs[attr] = poses
     return GroundTruth(**kwargs)
