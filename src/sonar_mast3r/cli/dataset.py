@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import inspect
 import json
 from pathlib import Path
 from typing import Any
@@ -15,9 +16,14 @@ _DATASET_HELP = (
 
 def register(app: typer.Typer) -> None:
     """Add the ``info``, ``validate`` and ``convert`` commands to ``app``."""
-    app.command("info")(info)
-    app.command("validate")(validate)
-    app.command("convert")(convert)
+    for name, fn in (("info", info), ("validate", validate), ("convert", convert)):
+        app.command(name, help=_flow(fn.__doc__ or ""))(fn)
+
+
+def _flow(doc: str) -> str:
+    """Docstring -> help text: paragraphs kept, line breaks inside a paragraph joined."""
+    paragraphs = inspect.cleandoc(doc).split("\n\n")
+    return "\n\n".join(" ".join(p.split()) for p in paragraphs)
 
 
 def info(
@@ -27,10 +33,11 @@ def info(
         None, min=0, help="Native and OASIS datasets: read only the first N frames of each pass."
     ),
 ) -> None:
-    """Summarise a dataset: passes, frame counts, sonar geometry, camera model, time span,
-    trajectory extent, calibration, ground truth and metadata.
+    """Summarise a dataset: frames, sonar, camera, time span, trajectory, ground truth.
 
-    Reads DATASET (any supported layout, detected automatically); writes nothing.
+    Prints the passes with their frame counts, the sonar geometry, the camera model, time
+    span and trajectory extent, calibration, ground truth and metadata. Reads DATASET (any
+    supported layout, detected automatically); writes nothing.
     """
     from rich.console import Console
 
@@ -56,12 +63,12 @@ def validate(
         True, "--meshes/--no-meshes", help="Also parse the ground-truth meshes (trimesh)."
     ),
 ) -> None:
-    """Check a dataset completely: every file is read and validated (shapes, dtypes, finite
-    values, rigid poses, increasing timestamps, format version), then soft checks run (empty
-    passes, all-black frames, time gaps, unreadable meshes).
+    """Check a dataset completely and report the first problem or any warnings.
 
-    Reads DATASET; writes nothing. Exit status: 0 = valid, 2 = invalid (the error names the
-    file and the problem), 1 = warnings with --strict.
+    Every file is read and validated (shapes, dtypes, finite values, rigid poses, increasing
+    timestamps, format version), then soft checks run (empty passes, all-black frames, time
+    gaps, unreadable meshes). Reads DATASET; writes nothing. Exit status: 0 = valid,
+    2 = invalid (the error names the file and the problem), 1 = warnings with --strict.
     """
     from rich.console import Console
 
@@ -95,7 +102,7 @@ def convert(
         None, min=0, help="Native and OASIS datasets: keep only the first N frames of each pass."
     ),
 ) -> None:
-    """Convert a dataset of any supported layout (e.g. an OASIS folder) to the native format.
+    """Convert a dataset of any layout (e.g. an OASIS folder) to the native format.
 
     Reads DATASET; writes the native dataset folder --out (meta.json, acoustic/, optical/,
     gt/; see docs/dataset-format.md), atomically. ROS recordings have more options in
