@@ -84,6 +84,11 @@ class GroundTruth:
     """Mesh of the whole scene (tank, floor, objects) in the world frame."""
     objects: list[ObjectTruth] = field(default_factory=list)
     occupancy: OccupancyGrid | None = None
+    sonar_poses: np.ndarray | None = None
+    """True sonar-to-world poses (N, 4, 4) of the acoustic frames (the frames carry the
+    *measured* ones), float64; simulated datasets only."""
+    camera_poses: np.ndarray | None = None
+    """True camera-to-world poses (N, 4, 4) of the optical frames, float64."""
 
 
 @dataclass(eq=False)
