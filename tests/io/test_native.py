@@ -26,7 +26,7 @@ from sonar_mast3r.io import (
     SonarGeometry,
     load_dataset,
 )
-from sonar_mast3r.io.native import read_native, write_native
+from sonar_mast3r.io.native import _umask, read_native, write_native
 
 HAS_GT_POSES = "sonar_poses" in {f.name for f in dataclasses.fields(GroundTruth)}
 
@@ -176,6 +176,7 @@ def test_round_trip_is_exact(tmp_path):
     back = read_native(out)
     assert_same(ds, back)
     assert back.root == out
+    assert out.stat().st_mode & 0o777 == 0o777 & ~_umask()
     gt = back.ground_truth
     assert gt.scene_mesh_path == out / "gt" / "scene.ply" and gt.scene_mesh_path.is_file()
     assert [o.name for o in gt.objects] == ["crate", "stick"]

@@ -274,6 +274,7 @@ def write_native(
 
     tmp = Path(tempfile.mkdtemp(prefix=f".{target.name}.", suffix=".tmp", dir=target.parent))
     try:
+        os.chmod(tmp, 0o777 & ~_umask())  # mkdtemp makes it private; a dataset is not
         if dataset.acoustic is not None:
             meta["acoustic"] = _write_acoustic(dataset.acoustic, tmp, progress)
         if dataset.optical is not None:
@@ -870,6 +871,12 @@ def _pydantic_problems(exc: ValidationError) -> str:
     return "; ".join(
         f"{'.'.join(str(p) for p in e['loc']) or '<root>'}: {e['msg']}" for e in exc.errors()
     )
+
+
+def _umask() -> int:
+    mask = os.umask(0o022)
+    os.umask(mask)
+    return mask
 
 
 def _is_empty_dir(p: Path) -> bool:
