@@ -169,9 +169,14 @@ def world_descriptors(P: torch.Tensor, dim: int = 24, seed: int = 3) -> torch.Te
     return d / d.norm(dim=-1, keepdim=True).clamp_min(1e-6)
 
 
-def contrast_confidence(img: torch.Tensor, gain: float = 12.0, ref: float = 0.04) -> torch.Tensor:
-    """(B, 3, H, W) images in [-1, 1] -> (B, H, W) confidence ``1 + gain·tanh(contrast/ref)``."""
+def contrast_confidence(img: torch.Tensor, gain: float = 12.0, ref: float = 0.05) -> torch.Tensor:
+    """(B, 3, H, W) images in [-1, 1] -> (B, H, W) confidence ``1 + gain·tanh(contrast/ref)``.
+
+    The contrast is the local mean gradient of the 5x5-smoothed gray image, so pixel noise on a
+    hazy frame does not count as texture.
+    """
     gray = (img.mean(1, keepdim=True) + 1) / 2
+    gray = F.avg_pool2d(gray, 5, stride=1, padding=2, count_include_pad=False)
     gx = gray[..., :, 1:] - gray[..., :, :-1]
     gy = gray[..., 1:, :] - gray[..., :-1, :]
     g = F.pad(gx.abs(), (0, 1)) + F.pad(gy.abs(), (0, 0, 0, 1))
@@ -259,3 +264,38 @@ class GroundTruthPointmapDouble(PointmapModel):
             out["Q_j"].append(Cj - 1)
         dev = enc_i.image.device
         return PairPrediction(**{k: torch.stack(v).float().to(dev) for k, v in out.items()})
+
+
+class AnalyticDepthDouble:
+    """TEST DOUBLE of ``F_D``: exact ray-length depth of the analytic scene, optionally biased.
+
+    ``bias`` shortens every depth by that many metres (a coarse voxel grid renders surfaces
+    early); ``outliers`` replaces that fraction of pixels with random depths.
+    """
+
+    def __init__(
+        self, spheres=DEFAULT_SPHERES, bias: float = 0.0, outliers: float = 0.0, seed: int = 0
+    ) -> None:
+        self.spheres = spheres
+        self.bias = bias
+        self.outliers = outliers
+        self.gen = torch.Generator().manual_seed(seed)
+
+    def __call__(self, camera: PinholeCamera, T_WC: np.ndarray) -> torch.Tensor:
+        rays = camera.rays(dtype=torch.float64)
+        T = torch.as_tensor(T_WC)
+        d = cast_scene(T[:3, 3], rays @ T[:3, :3].T, self.spheres) - self.bias
+        if self.outliers > 0:
+            m = torch.rand(d.shape, generator=self.gen) < self.outliers
+            d = torch.where(m, 0.1 + torch.rand(d.shape, generator=self.gen, dtype=d.dtype), d)
+        return d.float()
+
+
+def register_dataset(model: GroundTruthPointmapDouble, dataset: Dataset, rectifier) -> None:
+    """Register every frame's rectified image, TRUE pose and rectified GT depth with the double."""
+    true = dataset.metadata.get("true_poses")
+    if true is None and dataset.ground_truth is not None:
+        true = dataset.ground_truth.camera_poses
+    for k, f in enumerate(dataset.optical.frames):
+        rf = rectifier(f.image, f.depth)
+        model.register(rf.image, true[k], rf.depth)

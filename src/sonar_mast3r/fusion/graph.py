@@ -116,15 +116,24 @@ class FactorGraph:
             comps.setdefault(find(k), []).append(k)
         return sorted(comps.values(), key=lambda c: c[0])
 
-    def optimize(self, poses: dict[int, torch.Tensor], nodes: dict[int, GraphNode]) -> SolveReport:
+    def optimize(
+        self,
+        poses: dict[int, torch.Tensor],
+        nodes: dict[int, GraphNode],
+        touching: set[int] | None = None,
+    ) -> SolveReport:
         """Gauss-Newton on every component with >= 2 keyframes; updates ``poses`` in place.
 
         Args:
             poses: keyframe id -> (8,) float64 camera-to-world Sim(3).
             nodes: keyframe id -> :class:`GraphNode`.
+            touching: only solve the components containing one of these keyframes (the others
+                have not changed since their last solve); ``None`` solves all.
         """
         report = SolveReport()
         for comp in self.components():
+            if touching is not None and not touching.intersection(comp):
+                continue
             report.components.append(comp)
             facs = [f for f in self.factors if f.a in comp and f.b in comp]
             if len(comp) < 2 or not facs:

@@ -140,6 +140,7 @@ def refine_matches(
     p_int: torch.Tensor,
     radius: int = 3,
     dilation_max: int = 5,
+    chunk: int = 8192,
 ) -> torch.Tensor:
     """Descriptor refinement in a dilated window (spec §5.4).
 
@@ -147,29 +148,41 @@ def refine_matches(
         D1: (B, H, W, d) descriptors of image 1.
         D2q: (B, N, d) descriptors of the queries.
         p_int: (B, N, 2) int64 integer start pixels (u, v).
+        chunk: queries scored at once per level (bounds the (chunk, (2r+1)², d) gather).
 
     Returns:
-        (B, N, 2) int64 refined pixels. Candidates scanned with the column offset outer and the row
-        offset inner; a candidate replaces the best only when strictly greater; the best score is
-        not reset between levels and starts at the smallest positive normal half (≈6.1e-5).
+        (B, N, 2) int64 refined pixels. Same result as the sequential scan of upstream: the
+        candidates of a level are ordered column offset outer, row offset inner; the first maximum
+        of a level replaces the best only when strictly greater; the best score is not reset
+        between levels and starts at the smallest positive normal half (≈6.1e-5).
     """
     B, H, W, d = D1.shape
+    N = p_int.shape[1]
     table = D1.reshape(B, H * W, d)
-    best = torch.full(p_int.shape[:-1], 6.103515625e-05, dtype=D1.dtype, device=D1.device)
+    off = torch.arange(-radius, radius + 1, device=D1.device)
+    oa, ob = torch.meshgrid(off, off, indexing="ij")  # a (column) outer, b (row) inner
+    oa, ob = oa.reshape(-1), ob.reshape(-1)
+    best = torch.full((B, N), 6.103515625e-05, dtype=D1.dtype, device=D1.device)
     q = p_int.clone()
+    neg = torch.tensor(float("-inf"), dtype=D1.dtype, device=D1.device)
     for dil in range(dilation_max, 0, -1):
-        c = q.clone()
-        for a in range(-radius, radius + 1):
-            for b in range(-radius, radius + 1):
-                cu = c[..., 0] + dil * a
-                cv = c[..., 1] + dil * b
-                inside = (cu >= 0) & (cu < W) & (cv >= 0) & (cv < H)
-                lin = (cu.clamp(0, W - 1) + W * cv.clamp(0, H - 1)).unsqueeze(-1)
-                cand = torch.gather(table, 1, lin.expand(-1, -1, d))
-                score = (cand * D2q).sum(-1)
-                better = inside & (score > best)
-                best = torch.where(better, score, best)
-                q = torch.where(better.unsqueeze(-1), torch.stack((cu, cv), -1), q)
+        for s in range(0, N, chunk):
+            c = q[:, s : s + chunk]  # (B, n, 2) centre of this level
+            cu = c[..., :1] + dil * oa  # (B, n, K)
+            cv = c[..., 1:] + dil * ob
+            inside = (cu >= 0) & (cu < W) & (cv >= 0) & (cv < H)
+            lin = cu.clamp(0, W - 1) + W * cv.clamp(0, H - 1)
+            n, K = lin.shape[1], lin.shape[2]
+            cand = torch.gather(table, 1, lin.reshape(B, n * K, 1).expand(-1, -1, d))
+            score = (cand.reshape(B, n, K, d) * D2q[:, s : s + chunk, None, :]).sum(-1)
+            score = torch.where(inside, score, neg)
+            top, arg = score.max(-1)  # first maximum in scan order
+            better = top > best[:, s : s + chunk]
+            best[:, s : s + chunk] = torch.where(better, top, best[:, s : s + chunk])
+            new = torch.stack(
+                (cu.gather(-1, arg[..., None])[..., 0], cv.gather(-1, arg[..., None])[..., 0]), -1
+            )
+            q[:, s : s + chunk] = torch.where(better[..., None], new, c)
     return q
 
 

@@ -1,0 +1,186 @@
+"""Typed configuration of the fusion pipeline; every threshold carries the paper's symbol.
+
+Defaults: spec-mast3r-slam §10.1 (``matching.*``, ``local_opt.*``) and the paper (τ_i, τ_c,
+τ_q, τ_k, τ_r, τ_f). The paper reports that stricter confidence thresholds than MASt3R-SLAM's work
+better with external poses; the values below were calibrated on simulated data as described in
+``docs/fusion.md`` ("Calibrating the thresholds"). YAML presets live in
+``sonar_mast3r/configs/fusion*.yaml``; :func:`load_fusion_config` reads one (``inherit:`` allowed).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import TYPE_CHECKING, Any, Literal
+
+import yaml
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+
+from sonar_mast3r.errors import ConfigError
+from sonar_mast3r.optical.rectify import RectifyConfig
+
+if TYPE_CHECKING:
+    from sonar_mast3r.fusion.pipeline import AcousticDepth, Pipeline
+    from sonar_mast3r.models.base import PointmapModel
+
+
+class _Cfg(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+
+class ThresholdConfig(_Cfg):
+    """The paper's thresholds (symbol in the field description)."""
+
+    tau_i: float = Field(6.0, gt=0, description="τ_i: init when max(C_ii) > τ_i")
+    tau_c: float = Field(1.5, ge=0, description="τ_c: pointmap confidence gate of Ω_M' (C_k, C_f)")
+    tau_q: float = Field(2.0, ge=0, description="τ_q: match confidence gate sqrt(Q_f Q_k) of Ω_M'")
+    tau_k: float = Field(
+        0.333, gt=0, le=1, description="τ_k: new keyframe when min(α_match, α_unique) < τ_k"
+    )
+    tau_r: float = Field(0.05, ge=0, le=1, description="τ_r (< τ_k): recovery when α_match < τ_r")
+    tau_f: float = Field(0.1, ge=0, le=1, description="τ_f: graph edge when match fraction > τ_f")
+
+    @model_validator(mode="after")
+    def _order(self) -> ThresholdConfig:
+        if not self.tau_r < self.tau_k:
+            raise ValueError(f"tau_r ({self.tau_r}) must be smaller than tau_k ({self.tau_k})")
+        return self
+
+
+class ScaleConfig(_Cfg):
+    """Acoustic scale s_m (RANSAC over Ω_D') and pointmap refinement s_p."""
+
+    ransac_rel_thresh: float = Field(
+        0.05, gt=0, lt=1, description="RANSAC inlier: |s D_O − D_A| < thresh · D_A"
+    )
+    ransac_iterations: int = Field(128, gt=0)
+    ransac_max_eval: int = Field(20000, gt=0, description="pixels scoring each hypothesis")
+    min_pixels: int = Field(100, gt=0, description="fewer Ω_D' pixels: s_m invalid")
+    min_inlier_ratio: float = Field(0.2, ge=0, le=1, description="lower: s_m invalid")
+    refine_mode: Literal["pointmap", "paper"] = Field(
+        "pointmap",
+        description="s_p: 'pointmap' ||X_k − T_kf(s X_f)||², 'paper' ||X_k − s T_kf X_f||²",
+    )
+    min_matches: int = Field(50, gt=0, description="fewer Ω_M' matches: s_p = 1")
+    sp_range: tuple[float, float] = Field(
+        (0.5, 2.0), description="an s_p outside this range is rejected (set to 1)"
+    )
+    max_range: float | None = Field(None, gt=0, description="acoustic render max ray length")
+    subvoxel: bool = Field(False, description="acoustic render: sub-voxel entry depth")
+
+
+class MatchingConfig(_Cfg):
+    """Projective matching (spec §5.5) plus the query stride (CPU speed)."""
+
+    max_iter: int = Field(10, gt=0)
+    lambda_init: float = Field(1e-8, gt=0)
+    convergence_thresh: float = Field(1e-6, gt=0)
+    dist_thresh: float = Field(
+        0.05, gt=0, description="metres: matching runs on metric (s_m-scaled) pointmaps"
+    )
+    radius: int = Field(3, ge=0)
+    dilation_max: int = Field(5, ge=1)
+    query_stride: int = Field(
+        2, ge=1, description="match every k-th pixel of the keyframe in u and v (1 = all)"
+    )
+
+
+class GraphConfig(_Cfg):
+    """Backend (spec §8, §10.1 ``local_opt``) and the alignment X."""
+
+    max_iters: int = Field(10, gt=0)
+    delta_norm: float = Field(1e-8, gt=0)
+    sigma_ray: float = Field(0.003, gt=0)
+    sigma_dist: float = Field(10.0, gt=0)
+    huber: float = Field(1.345, gt=0)
+    edge_candidates: int = Field(
+        3, ge=0, description="besides the previous keyframe, the k nearest keyframes by arm pose"
+    )
+    candidate_max_distance: float = Field(0.5, gt=0, description="metres between camera centres")
+    candidate_max_angle_deg: float = Field(60.0, gt=0, le=180)
+    align_with_scale: bool = Field(
+        False, description="X as Sim(3) (arm sets the scale) instead of rigid (sonar sets it)"
+    )
+
+
+class KeyframeConfig(_Cfg):
+    filtering_mode: Literal["weighted_pointmap", "recent", "first"] = "weighted_pointmap"
+    export_conf: float = Field(1.5, ge=0, description="points with C̄ > this go to the map")
+    recovery_window: int = Field(10, gt=0, description="recent frames searched in recovery")
+    color_correction: Literal["equalize", "clahe", "none"] = "equalize"
+
+
+class FusionConfig(_Cfg):
+    """Everything the pipeline needs; ``setup()`` builds a :class:`Pipeline`."""
+
+    thresholds: ThresholdConfig = Field(default_factory=ThresholdConfig)
+    scale: ScaleConfig = Field(default_factory=ScaleConfig)
+    matching: MatchingConfig = Field(default_factory=MatchingConfig)
+    graph: GraphConfig = Field(default_factory=GraphConfig)
+    keyframes: KeyframeConfig = Field(default_factory=KeyframeConfig)
+    rectify: RectifyConfig = Field(default_factory=RectifyConfig)
+    seed: int = 0
+
+    def setup(
+        self,
+        model: PointmapModel,
+        acoustic_depth: AcousticDepth,
+        camera: Any,
+        *,
+        device: str | None = None,
+    ) -> Pipeline:
+        """Build the streaming pipeline for a source ``camera`` (fisheye or pinhole model)."""
+        from sonar_mast3r.fusion.pipeline import Pipeline
+
+        return Pipeline(self, model, acoustic_depth, camera, device=device)
+
+
+def _merge(base: dict, over: dict) -> dict:
+    out = dict(base)
+    for k, v in over.items():
+        out[k] = _merge(out[k], v) if isinstance(v, dict) and isinstance(out.get(k), dict) else v
+    return out
+
+
+def _read_yaml(path: Path, depth: int = 0) -> dict:
+    if depth > 8:
+        raise ConfigError(f"{path}: 'inherit' chain too deep")
+    if not path.is_file():
+        raise ConfigError(f"{path}: fusion config file not found")
+    try:
+        data = yaml.safe_load(path.read_text()) or {}
+    except yaml.YAMLError as exc:
+        raise ConfigError(f"{path}: not valid YAML: {exc}") from None
+    if not isinstance(data, dict):
+        raise ConfigError(f"{path}: expected a mapping at the top level")
+    parent = data.pop("inherit", None)
+    if parent:
+        p = Path(parent)
+        if not p.is_absolute():
+            p = path.parent / p
+        data = _merge(_read_yaml(p, depth + 1), data)
+    return data
+
+
+def preset_path(name: str) -> Path:
+    """Path of a packaged preset (``"fusion"``, ``"fusion_realtime_cpu"``, ...)."""
+    return Path(__file__).resolve().parents[1] / "configs" / f"{name}.yaml"
+
+
+def load_fusion_config(path: str | Path | None = None, **overrides: Any) -> FusionConfig:
+    """Read a YAML preset (default: the packaged ``fusion.yaml``) into a :class:`FusionConfig`.
+
+    A value that is not a file path but a preset name (``fusion_realtime_cpu``) is looked up in
+    ``sonar_mast3r/configs``. Unknown keys and out-of-range values raise :class:`ConfigError`.
+    """
+    if path is None:
+        p = preset_path("fusion")
+    else:
+        p = Path(path)
+        if not p.exists() and preset_path(str(path)).is_file():
+            p = preset_path(str(path))
+    data = _merge(_read_yaml(p), overrides)
+    try:
+        return FusionConfig.model_validate(data)
+    except ValidationError as exc:
+        msgs = "; ".join(f"{'.'.join(str(x) for x in e['loc'])}: {e['msg']}" for e in exc.errors())
+        raise ConfigError(f"{p}: invalid fusion config: {msgs}") from None

@@ -1,0 +1,106 @@
+"""End-to-end fusion with the ground-truth test-double backend on the analytic scene."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from sonar_mast3r.errors import ConfigError
+from sonar_mast3r.fusion.config import FusionConfig, load_fusion_config
+from sonar_mast3r.fusion.pipeline import run_offline, run_realtime
+from tests.doubles import synthetic_dataset
+from tests.fusion.helpers import build, keyframe_errors, small_config
+
+
+def test_metric_scale_and_keyframe_poses() -> None:
+    pipe, ds = build()
+    res = run_offline(pipe, ds.optical.frames)
+    assert res[0].mode == "keyframe"
+    assert len(pipe.map) >= 2
+    # the double draws a random scale per pair: s_m must undo it every time
+    assert np.std([r.s_m for r in res]) > 0.2
+    err = keyframe_errors(pipe, ds)
+    assert np.all(np.abs(err["ratio"] - 1) < 0.02), err["ratio"]
+    # final poses within the arm-pose noise (3 mm per axis)
+    rms_opt = np.sqrt(np.mean(err["opt"] ** 2))
+    rms_arm = np.sqrt(np.mean(err["arm"] ** 2))
+    assert rms_opt < rms_arm + 0.003, (rms_opt, rms_arm)
+    pts, cols, ids = pipe.point_cloud()
+    assert len(pts) > 1000 and cols.dtype == np.uint8 and set(ids) == set(range(len(pipe.map)))
+
+
+def test_turbid_gap_splits_graph_and_both_parts_are_optimized_and_aligned() -> None:
+    ds = synthetic_dataset(44, path_length=1.9, haze_frames=(16, 26), seed=1)
+    pipe, _ = build(ds)
+    res = run_offline(pipe, ds.optical.frames)
+    modes = [r.mode for r in res]
+    assert "recovery" in modes[16:27]
+    comps = pipe.graph.components()
+    assert len(comps) >= 2
+    pre = [k.keyframe_id for k in pipe.map.keyframes if k.frame_index < 16]
+    post = [k.keyframe_id for k in pipe.map.keyframes if k.frame_index >= 26]
+    assert len(pre) >= 2 and len(post) >= 2
+    assert pipe.map.component_of[pre[0]] != pipe.map.component_of[post[-1]]
+    solved = {
+        c[0]
+        for rep in pipe.solve_reports
+        for c, it in zip(rep.components, rep.iterations, strict=True)
+        if it > 0
+    }
+    assert pipe.map.component_of[pre[-1]] in solved and pipe.map.component_of[post[-1]] in solved
+    assert set(pipe.map.alignment) == {c[0] for c in comps}
+    err = keyframe_errors(pipe, ds)
+    assert np.all(np.abs(err["ratio"] - 1) < 0.02)
+    assert np.sqrt(np.mean(err["opt"] ** 2)) < np.sqrt(np.mean(err["arm"] ** 2)) + 0.003
+
+
+def test_pose_needing_backend_initializes_with_previous_frame() -> None:
+    ds = synthetic_dataset(6, path_length=0.2)
+    pipe, _ = build(ds, needs_pose=True)
+    res = run_offline(pipe, ds.optical.frames)
+    assert res[0].mode == "init" and res[1].mode == "keyframe"
+    assert all(r.mode == "track" for r in res[2:])
+
+
+def test_realtime_drops_what_it_cannot_keep_up_with() -> None:
+    ds = synthetic_dataset(8, path_length=0.2)
+    pipe, _ = build(ds)
+    t = [0.0]
+
+    def clock() -> float:  # every processed frame "costs" 0.25 s of a 0.1 s frame period
+        return t[0]
+
+    def sleep(dt: float) -> None:
+        t[0] += dt
+
+    step = pipe.step
+
+    def slow_step(frame):
+        t[0] += 0.25
+        return step(frame)
+
+    pipe.step = slow_step  # type: ignore[method-assign]
+    res = run_realtime(pipe, ds.optical.frames, clock=clock, sleep=sleep)
+    assert len(res) == 8
+    assert sum(r.mode == "dropped" for r in res) >= 4
+    assert res[0].mode == "keyframe"
+
+
+def test_config_presets_and_validation(tmp_path) -> None:
+    cfg = load_fusion_config()
+    assert cfg.thresholds.tau_r < cfg.thresholds.tau_k
+    rt = load_fusion_config("fusion_realtime_cpu")
+    assert rt.matching.query_stride >= cfg.matching.query_stride
+    bad = tmp_path / "bad.yaml"
+    bad.write_text("thresholds: {tau_r: 0.5, tau_k: 0.3}\n")
+    with pytest.raises(ConfigError, match="tau_r"):
+        load_fusion_config(bad)
+    bad.write_text("thresholds: {tau_x: 1}\n")
+    with pytest.raises(ConfigError, match="tau_x"):
+        load_fusion_config(bad)
+    child = tmp_path / "child.yaml"
+    child.write_text("inherit: fusion_base.yaml\nseed: 3\n")
+    (tmp_path / "fusion_base.yaml").write_text("thresholds: {tau_q: 2.5}\n")
+    c = load_fusion_config(child)
+    assert c.seed == 3 and c.thresholds.tau_q == 2.5
+    assert isinstance(small_config(), FusionConfig)
