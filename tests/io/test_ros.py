@@ -311,10 +311,15 @@ def _outcome(path) -> str:
 
 
 def test_load_dataset_dispatches_to_ros(bag):
+    from sonar_mast3r.errors import ConfigError
     from sonar_mast3r.io.loader import load_dataset
 
     truth = bag(storage="mcap")
-    _check_exact(load_dataset(truth.path), truth)
+    _check_exact(load_dataset(truth.path, progress=True), truth)
+    ds = load_dataset(truth.path, max_frames=3)
+    assert len(ds.acoustic.frames) == 3 and len(ds.optical.frames) == 3
+    with pytest.raises(ConfigError, match="bogus"):
+        load_dataset(truth.path, bogus=1)
 
 
 def test_cli_import_writes_native(tmp_path):

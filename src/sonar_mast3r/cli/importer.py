@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import warnings
 from pathlib import Path
-from typing import Any
 
 import typer
 
@@ -145,7 +144,7 @@ def import_recording(
                 from sonar_mast3r.errors import ConfigError
 
                 raise ConfigError(f"invalid import option: {exc}") from None
-            dataset = _read_with_progress(read_recording, source, cfg)
+            dataset = read_recording(source, cfg, progress=True)
     for w in caught:
         console.print(f"[yellow]warning:[/] {w.message}", highlight=False)
     from sonar_mast3r.io.native import write_native
@@ -154,24 +153,6 @@ def import_recording(
         dataset, out, overwrite=overwrite, image_format="jpg" if jpg else "png", progress=True
     )
     _summary(dataset, out, console)
-
-
-def _read_with_progress(read_recording, source: Path, cfg) -> Any:
-    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TimeRemainingColumn
-
-    with Progress(
-        "[progress.description]{task.description}",
-        BarColumn(),
-        MofNCompleteColumn(),
-        TimeRemainingColumn(),
-        transient=True,
-    ) as bar:
-        task = bar.add_task(f"reading {source.name}", total=None)
-
-        def update(done: int, total: int) -> None:
-            bar.update(task, completed=done, total=total)
-
-        return read_recording(source, cfg, progress=update)
 
 
 def _list(source: Path, console) -> None:

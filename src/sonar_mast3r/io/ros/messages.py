@@ -94,6 +94,8 @@ def _as_intensity(a: np.ndarray) -> np.ndarray:
 
 
 def _sorted_scan(image: np.ndarray, az: np.ndarray, ranges: np.ndarray, where: str, freq: float):
+    if az.size == 0 or ranges.size == 0:
+        raise RecordingError(f"{where}: empty sonar image ({ranges.size} ranges x {az.size} beams)")
     if az.size > 1:
         d = np.diff(az)
         if np.all(d < 0):

@@ -26,9 +26,12 @@ IMAGE = "sensor_msgs/msg/Image"
 COMPRESSED_IMAGE = "sensor_msgs/msg/CompressedImage"
 CAMERA_INFO = "sensor_msgs/msg/CameraInfo"
 TF_MESSAGE = "tf2_msgs/msg/TFMessage"
+TF_LEGACY = "tf/msg/tfMessage"
 
 SONAR_TYPES = (PROJECTED_SONAR_IMAGE, SONAR_IMAGE, RAW_DATA)
 IMAGE_TYPES = (IMAGE, COMPRESSED_IMAGE)
+TF_TYPES = (TF_MESSAGE, TF_LEGACY)
+"""``tf/tfMessage`` is the pre-tf2 ROS 1 type (same layout)."""
 
 _PING_INFO = """\
 float32 frequency

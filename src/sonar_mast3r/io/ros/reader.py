@@ -19,6 +19,7 @@ What was skipped, and why, is in ``dataset.metadata["import"]`` and in one warni
 
 from __future__ import annotations
 
+import contextlib
 import math
 import warnings
 from collections.abc import Callable
@@ -29,15 +30,15 @@ from typing import Any, Literal
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
-from sonar_mast3r.errors import RecordingError
+from sonar_mast3r.errors import ConfigError, RecordingError
 from sonar_mast3r.io.camera import CameraFrame
 from sonar_mast3r.io.dataset import AcousticPass, Calibration, Dataset, OpticalPass
-from sonar_mast3r.io.oculus import parse_ping, ping_geometry, same_geometry
+from sonar_mast3r.io.oculus import is_ping_message, parse_ping, ping_geometry, same_geometry
 from sonar_mast3r.io.poses import validate_pose
 from sonar_mast3r.io.ros import messages as msgs
 from sonar_mast3r.io.ros import msgdefs as defs
 from sonar_mast3r.io.sonar import SonarFrame, SonarGeometry
-from sonar_mast3r.io.sync import SyncConfig, TransformBuffer, find_gaps, monotonic_mask
+from sonar_mast3r.io.sync import SyncConfig, TransformBuffer, find_gaps
 
 ROS_SUFFIXES = (".bag", ".db3", ".mcap")
 
@@ -320,18 +321,47 @@ def _sibling_info(topic: str, infos: list[str]) -> str | None:
     return None
 
 
-@dataclass(eq=False)
-class _Sample:
-    stamp: float
-    frame_id: str
-    payload: Any
+@contextlib.contextmanager
+def _progress_bar(label: str):
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TimeRemainingColumn
+
+    with Progress(
+        "[progress.description]{task.description}",
+        BarColumn(),
+        MofNCompleteColumn(),
+        TimeRemainingColumn(),
+        transient=True,
+    ) as bar:
+        task = bar.add_task(label, total=None)
+
+        def update(done: int, total: int) -> None:
+            bar.update(task, completed=done, total=total)
+
+        yield update
+
+
+def _iterate(reader, conns, progress, state: dict):
+    """Messages of ``conns`` in time order; a damaged tail ends the iteration (noted)."""
+    it = reader.messages(connections=conns)
+    while True:
+        try:
+            conn, t_ns, raw = next(it)
+        except StopIteration:
+            return
+        except Exception as exc:  # a corrupt chunk ends the readable part of the file
+            state["truncated"] = f"{type(exc).__name__}: {exc}"
+            return
+        state["done"] += 1
+        if progress is not None and (state["done"] % 64 == 0):
+            progress(state["done"], state["total"])
+        yield conn, t_ns, raw
 
 
 def read_recording(
     path: str | Path,
     config: RosImportConfig | None = None,
     *,
-    progress: Callable[[int, int], None] | None = None,
+    progress: bool | Callable[[int, int], None] | None = None,
     **overrides: Any,
 ) -> Dataset:
     """Import a ROS recording as a :class:`~sonar_mast3r.io.dataset.Dataset`.
@@ -339,17 +369,27 @@ def read_recording(
     Args:
         path: ``.bag`` (ROS 1), ``.db3`` / ``.mcap`` file or rosbag2 folder (ROS 2).
         config: options (:class:`RosImportConfig`); keyword ``overrides`` replace its fields.
-        progress: called as ``progress(done, total)`` while messages are read.
+        progress: ``True`` for a progress bar, or a callable ``progress(done, total)``.
 
-    Sonar poses are ``T_base_sonar`` in the package's sonar axes, camera poses
-    ``T_base_camera`` in OpenCV axes, both interpolated to each frame's time. Raises
-    :class:`RecordingError` for unreadable recordings, missing topics / TF frames, or when no
-    frame of a selected stream has a pose.
+    Two passes: TF and CameraInfo first, then the sensor topics, each frame decoded only if
+    it has a pose (so frames outside the TF span cost no memory). Sonar poses are
+    ``T_base_sonar`` in the package's sonar axes, camera poses ``T_base_camera`` in OpenCV
+    axes, both interpolated to each frame's time. Raises :class:`RecordingError` for
+    unreadable recordings, missing topics / TF frames, or when no frame of a selected stream
+    has a pose.
     """
     path = Path(path)
     cfg = config or RosImportConfig()
     if overrides:
-        cfg = RosImportConfig.model_validate({**cfg.model_dump(), **overrides})
+        try:
+            cfg = RosImportConfig.model_validate({**cfg.model_dump(), **overrides})
+        except ValueError as exc:
+            raise ConfigError(f"invalid ROS import option(s) {sorted(overrides)}: {exc}") from None
+    if progress is True:
+        with _progress_bar(f"reading {path.name}") as update:
+            return read_recording(path, cfg, progress=update)
+    if progress is False:
+        progress = None
     reader, ros_version, _ = _open_reader(path)
     try:
         info = RecordingInfo(
@@ -365,120 +405,124 @@ def read_recording(
         )
         sonar_topic, cam_topic, info_topic = _pick_topics(info, cfg)
         types = {t.topic: t.msgtype for t in info.topics}
-        tf_topics = [t.topic for t in info.topics if t.msgtype == defs.TF_MESSAGE]
-        wanted = {sonar_topic, cam_topic, info_topic, *tf_topics} - {None}
-        conns = [c for c in reader.connections if c.topic in wanted]
-        total = sum(c.msgcount for c in conns)
+        tf_topics = [t.topic for t in info.topics if t.msgtype in defs.TF_TYPES]
+        if not tf_topics:
+            raise RecordingError(
+                f"{path}: the recording has no TF (tf2_msgs/TFMessage on /tf or /tf_static); "
+                "sensor poses cannot be computed"
+            )
+        meta_conns = [c for c in reader.connections if c.topic in {info_topic, *tf_topics}]
+        sensor_conns = [c for c in reader.connections if c.topic in {sonar_topic, cam_topic}]
+        state = {
+            "done": 0,
+            "total": sum(c.msgcount for c in meta_conns + sensor_conns),
+            "truncated": None,
+        }
+        # pass 1: transforms and camera calibration
         tf = TransformBuffer(max_gap=cfg.sync.max_tf_gap, tolerance=cfg.sync.tolerance)
-        sonar_rep = StreamReport(sonar_topic or "")
-        cam_rep = StreamReport(cam_topic or "")
-        sonar_samples: list[_Sample] = []
-        cam_samples: list[_Sample] = []
         camera_infos: list[Any] = []
         tf_corrupt = 0
-        truncated = None
-        done = 0
-        it = reader.messages(connections=conns)
-        while True:
+        for conn, _t_ns, raw in _iterate(reader, meta_conns, progress, state):
             try:
-                conn, t_ns, raw = next(it)
-            except StopIteration:
-                break
-            except Exception as exc:  # a corrupt chunk ends the readable part of the file
-                truncated = f"{type(exc).__name__}: {exc}"
-                break
-            done += 1
-            if progress is not None and (done % 64 == 0 or done == total):
-                progress(done, total)
-            topic = conn.topic
+                msg = reader.deserialize(raw, conn.msgtype)
+            except Exception:
+                tf_corrupt += 1
+                continue
+            if conn.topic == info_topic:
+                camera_infos.append(msg)
+                continue
+            static = conn.topic.rstrip("/").endswith("tf_static")
+            for tr in msg.transforms:
+                r, q = tr.transform.translation, tr.transform.rotation
+                tf.add(
+                    tr.header.frame_id,
+                    tr.child_frame_id,
+                    msgs.stamp_seconds(tr.header.stamp),
+                    (r.x, r.y, r.z),
+                    (q.x, q.y, q.z, q.w),
+                    static=static,
+                )
+        if tf.stats.messages == 0:
+            raise RecordingError(
+                f"{path}: the recording's TF topics hold no transform; sensor poses cannot be "
+                "computed"
+            )
+        tf.finalize()
+        report: dict[str, Any] = {
+            "source": str(path),
+            "format": info.storage,
+            "ros_version": ros_version,
+            "tf_messages": tf.stats.messages,
+            "tf_corrupt": tf_corrupt,
+            "tf_duplicates": tf.stats.duplicates,
+            "tf_out_of_order": tf.stats.out_of_order,
+            "tf_reparented": list(tf.stats.reparented),
+            "sync": cfg.sync.model_dump(),
+        }
+        streams: dict[str, _Stream] = {}
+        if sonar_topic is not None:
+            streams[sonar_topic] = _Stream("sonar", sonar_topic, types[sonar_topic], cfg, tf, path)
+        if cam_topic is not None:
+            if not camera_infos:
+                raise RecordingError(f"{path}: the camera info topic {info_topic} is empty")
+            calib = msgs.camera_from_info(camera_infos[0], f"{path} {info_topic}", cfg.distortion)
+            k0 = msgs.camera_matrix(camera_infos[0])
+            changed = sum(
+                1 for m in camera_infos[1:] if not np.array_equal(msgs.camera_matrix(m), k0)
+            )
+            report["camera_model"] = {
+                "distortion_model": calib.distortion_model,
+                "distortion": calib.distortion.tolist(),
+                "undistorted": calib.maps is not None,
+                "camera_info_changes": changed,
+            }
+            streams[cam_topic] = _Stream("camera", cam_topic, types[cam_topic], cfg, tf, path)
+            streams[cam_topic].calib = calib
+        # pass 2: sensor frames, posed as they stream by
+        base = cfg.base_frame
+        for conn, t_ns, raw in _iterate(reader, sensor_conns, progress, state):
+            st = streams[conn.topic]
             try:
                 msg = reader.deserialize(raw, conn.msgtype)
             except Exception as exc:
-                if topic == sonar_topic:
-                    sonar_rep.messages += 1
-                    sonar_rep.corrupt += 1
-                    sonar_rep.note(f"undecodable message at {t_ns * 1e-9:.6f}: {exc}")
-                elif topic == cam_topic:
-                    cam_rep.messages += 1
-                    cam_rep.corrupt += 1
-                    cam_rep.note(f"undecodable message at {t_ns * 1e-9:.6f}: {exc}")
-                else:
-                    tf_corrupt += 1
+                st.rep.messages += 1
+                st.rep.corrupt += 1
+                st.rep.note(f"undecodable message at {t_ns * 1e-9:.6f}: {exc}")
                 continue
-            if topic in tf_topics:
-                static = topic.rstrip("/").endswith("tf_static")
-                for tr in msg.transforms:
-                    r, q = tr.transform.translation, tr.transform.rotation
-                    tf.add(
-                        tr.header.frame_id,
-                        tr.child_frame_id,
-                        msgs.stamp_seconds(tr.header.stamp),
-                        (r.x, r.y, r.z),
-                        (q.x, q.y, q.z, q.w),
-                        static=static,
-                    )
-            elif topic == info_topic:
-                camera_infos.append(msg)
-            elif topic == sonar_topic:
-                _collect(msg, t_ns, sonar_rep, sonar_samples, cfg, types[topic], path)
-            elif topic == cam_topic:
-                _collect(msg, t_ns, cam_rep, cam_samples, cfg, types[topic], path)
+            base = st.add(msg, t_ns, base)
         if progress is not None:
-            progress(total, total)
+            progress(state["total"], state["total"])
     finally:
         reader.close()
 
-    report: dict[str, Any] = {
-        "source": str(path),
-        "format": info.storage,
-        "ros_version": ros_version,
-        "tf_messages": tf.stats.messages,
-        "tf_corrupt": tf_corrupt,
-        "tf_duplicates": 0,
-        "tf_out_of_order": 0,
-        "truncated": truncated,
-        "sync": cfg.sync.model_dump(),
-    }
-    if truncated:
+    report["truncated"] = state["truncated"]
+    if state["truncated"]:
         warnings.warn(
-            f"{path}: the recording is damaged after {done} of {total} messages ({truncated}); "
-            "imported what came before",
+            f"{path}: the recording is damaged ({state['truncated']}); imported the readable part",
             stacklevel=2,
         )
-    if not tf_topics or tf.stats.messages == 0:
-        raise RecordingError(
-            f"{path}: the recording has no TF (tf2_msgs/TFMessage on /tf or /tf_static); sensor "
-            "poses cannot be computed"
-        )
-    tf.finalize()
-    report["tf_duplicates"] = tf.stats.duplicates
-    report["tf_out_of_order"] = tf.stats.out_of_order
-    report["tf_reparented"] = list(tf.stats.reparented)
-
     acoustic = optical = None
-    calib = Calibration()
     frames_used: dict[str, str] = {}
-    base = cfg.base_frame
-    if sonar_topic is not None:
-        acoustic, s_frame, base = _build_acoustic(
-            sonar_samples, sonar_rep, tf, cfg, types[sonar_topic], base, path
-        )
-        frames_used["sonar"] = s_frame
-        report["sonar"] = sonar_rep.as_dict()
-    if cam_topic is not None:
-        optical, c_frame, base = _build_optical(
-            cam_samples, cam_rep, camera_infos, tf, cfg, base, path, report
-        )
-        frames_used["camera"] = c_frame
-        report["camera"] = cam_rep.as_dict()
+    for st in streams.values():
+        ds_pass = st.finish()
+        frames_used[st.kind] = st.frame or ""
+        report[st.kind] = st.rep.as_dict()
+        if st.kind == "sonar":
+            acoustic = ds_pass
+        else:
+            optical = ds_pass
     report["base_frame"] = base
     report["frames"] = frames_used
+    calib_out = Calibration()
     if cfg.wrist_frame is not None:
-        calib = _calibration(tf, cfg, frames_used, acoustic, optical, types.get(sonar_topic or ""))
-    for rep, what in ((sonar_rep, "sonar"), (cam_rep, "camera")):
-        if rep.topic and rep.skipped:
+        calib_out = _calibration(
+            tf, cfg, frames_used, acoustic, optical, types.get(sonar_topic or "")
+        )
+    for st in streams.values():
+        rep = st.rep
+        if rep.skipped:
             warnings.warn(
-                f"{path}: {what} topic {rep.topic}: skipped {rep.skipped} of {rep.messages} "
+                f"{path}: {st.kind} topic {rep.topic}: skipped {rep.skipped} of {rep.messages} "
                 f"frame(s) ({rep.outside_tf} outside the TF time span, {rep.non_monotonic} "
                 f"non-monotonic, {rep.corrupt} corrupt, {rep.geometry_changed} with another "
                 f"geometry); kept {rep.kept}",
@@ -489,7 +533,7 @@ def read_recording(
         name=path.stem if path.is_file() else path.name,
         acoustic=acoustic,
         optical=optical,
-        calibration=calib,
+        calibration=calib_out,
         metadata={
             "source": str(path),
             "format": info.storage,
@@ -500,57 +544,145 @@ def read_recording(
     )
 
 
-def _collect(msg, t_ns: int, rep: StreamReport, out: list[_Sample], cfg, msgtype, path) -> None:
-    rep.messages += 1
-    if (rep.messages - 1) % cfg.stride:
-        rep.stride_skipped += 1
-        return
-    if cfg.max_frames is not None and len(out) >= cfg.max_frames:
-        rep.stride_skipped += 1
-        return
-    stamp = t_ns * 1e-9
-    if cfg.use_header_stamp:
-        hs = msg.header.stamp
-        if hs.sec == 0 and hs.nanosec == 0:
-            rep.zero_stamp += 1
+def _sonar_axes(cfg: RosImportConfig, msgtype: str) -> str:
+    if cfg.sonar_axes != "auto":
+        return cfg.sonar_axes
+    return "projected" if msgtype == defs.PROJECTED_SONAR_IMAGE else "frd"
+
+
+class _Stream:
+    """One sensor topic being imported: stride, clock offset, monotonicity, pose, decoding."""
+
+    def __init__(self, kind: str, topic: str, msgtype: str, cfg, tf: TransformBuffer, path):
+        self.kind, self.topic, self.msgtype = kind, topic, msgtype
+        self.cfg, self.tf, self.path = cfg, tf, path
+        self.rep = StreamReport(topic)
+        self.offset = cfg.sync.sonar_offset if kind == "sonar" else cfg.sync.camera_offset
+        self.frame: str | None = None
+        self.base: str | None = None
+        self.T_fix = np.eye(4)
+        if kind == "sonar":
+            self.T_fix = msgs.axes_transform(_sonar_axes(cfg, msgtype))
+        elif cfg.camera_axes == "body":
+            self.T_fix[:3, :3] = msgs.BODY_FROM_OPTICAL
+        self.calib: msgs.CameraCalibration | None = None
+        self.geometry: SonarGeometry | None = None
+        self.frames: list = []
+        self.times: list[float] = []  # every monotonic sample time (for gaps)
+        self.last = -math.inf
+        self.first_t: float | None = None
+
+    def add(self, msg, t_ns: int, base: str | None) -> str | None:
+        rep, cfg = self.rep, self.cfg
+        if self.msgtype == defs.RAW_DATA and not is_ping_message(
+            bytes(np.asarray(msg.data[:16], dtype=np.uint8))
+        ):
+            rep.other += 1  # e.g. the fire messages sent to the sonar
+            return base
+        rep.messages += 1
+        if (rep.messages - 1) % cfg.stride or (
+            cfg.max_frames is not None and len(self.frames) >= cfg.max_frames
+        ):
+            rep.stride_skipped += 1
+            return base
+        stamp = t_ns * 1e-9
+        if cfg.use_header_stamp:
+            hs = msg.header.stamp
+            if hs.sec == 0 and hs.nanosec == 0:
+                rep.zero_stamp += 1
+            else:
+                stamp = msgs.stamp_seconds(hs)
+        t = stamp + self.offset
+        if not (math.isfinite(t) and t > self.last):
+            rep.non_monotonic += 1
+            return base
+        self.last = t
+        self.times.append(t)
+        if self.first_t is None:
+            self.first_t = t
+        if self.frame is None:
+            self.frame = (
+                (cfg.sonar_frame if self.kind == "sonar" else cfg.camera_frame)
+                or msg.header.frame_id
+            ).lstrip("/")
+            self.base = _resolve_base(self.tf, self.frame, base, self.path)
+        T, ok = self.tf.lookup(self.base, self.frame, np.array([t]))
+        if not ok[0]:
+            rep.outside_tf += 1
+            return self.base
+        where = f"{self.path} {self.topic} @ {t:.6f}"
+        try:
+            frame = self._decode(msg, where, t, T[0] @ self.T_fix)
+        except RecordingError as exc:
+            rep.corrupt += 1
+            rep.note(str(exc))
+            return self.base
+        if frame is not None:
+            frame.index = len(self.frames)
+            self.frames.append(frame)
+        return self.base
+
+    def _decode(self, msg, where: str, t: float, T: np.ndarray):
+        cfg = self.cfg
+        if self.kind == "camera":
+            if self.msgtype == defs.IMAGE:
+                img = msgs.decode_image(msg, where)
+            else:
+                img = msgs.decode_compressed_image(msg, where)
+            cam = self.calib.camera
+            if img.shape[:2] != (cam.height, cam.width):
+                self.rep.geometry_changed += 1
+                self.rep.note(
+                    f"{where}: image {img.shape[1]}x{img.shape[0]} does not match the "
+                    f"CameraInfo {cam.width}x{cam.height}"
+                )
+                return None
+            pose = validate_pose(T, self.path, f"camera pose at t={t:.6f}")
+            return CameraFrame(self.calib.apply(img), float(t), pose)
+        ap = math.radians(cfg.elevation_aperture_deg)
+        if self.msgtype == defs.RAW_DATA:
+            ping = parse_ping(bytes(np.asarray(msg.data, dtype=np.uint8)), where)
+            g = ping_geometry(ping, ap)
+            img = ping.image if ping.image.dtype == np.uint8 else ping.image.astype(np.float32)
         else:
-            stamp = msgs.stamp_seconds(hs)
-    where = f"{path} {rep.topic} @ {stamp:.6f}"
-    try:
-        if msgtype == defs.PROJECTED_SONAR_IMAGE:
-            payload: Any = msgs.decode_projected_sonar_image(msg, where)
-        elif msgtype == defs.SONAR_IMAGE:
-            payload = msgs.decode_sonar_image(msg, where, cfg.sonar_image_order)
-        elif msgtype == defs.RAW_DATA:
-            data = bytes(np.asarray(msg.data, dtype=np.uint8))
-            from sonar_mast3r.io.oculus import is_ping_message
+            if self.msgtype == defs.PROJECTED_SONAR_IMAGE:
+                scan = msgs.decode_projected_sonar_image(msg, where)
+            else:
+                scan = msgs.decode_sonar_image(msg, where, cfg.sonar_image_order)
+            g = msgs.scan_geometry(scan, ap, self.msgtype.split("/")[-1])
+            img = scan.image
+        if self.geometry is None:
+            self.geometry = g
+        elif not same_geometry(self.geometry, g):
+            self.rep.geometry_changed += 1
+            return None
+        pose = validate_pose(T, self.path, f"sonar pose at t={t:.6f}")
+        return SonarFrame(image=img, timestamp=float(t), pose=pose)
 
-            if not is_ping_message(data):
-                rep.other += 1
-                rep.messages -= 1
-                return
-            payload = parse_ping(data, where)
-        elif msgtype == defs.IMAGE:
-            payload = msgs.decode_image(msg, where)
-        elif msgtype == defs.COMPRESSED_IMAGE:
-            payload = msgs.decode_compressed_image(msg, where)
-        else:  # pragma: no cover - topics are filtered by type before
-            raise RecordingError(f"{where}: unexpected type {msgtype}")
-    except RecordingError as exc:
-        rep.corrupt += 1
-        rep.note(str(exc))
-        return
-    out.append(_Sample(stamp, msg.header.frame_id.lstrip("/"), payload))
-
-
-def _ordered(
-    samples: list[_Sample], rep: StreamReport, offset: float
-) -> tuple[list[_Sample], np.ndarray]:
-    t = np.array([s.stamp for s in samples], dtype=np.float64) + offset
-    keep = monotonic_mask(t)
-    rep.non_monotonic += int(keep.size - keep.sum())
-    kept = [s for s, k in zip(samples, keep, strict=True) if k]
-    return kept, t[keep]
+    def finish(self):
+        rep = self.rep
+        rep.kept = len(self.frames)
+        rep.gaps = [
+            (g.start, g.end)
+            for g in find_gaps(np.array(self.times), rep.topic, self.cfg.sync.gap_factor)
+        ]
+        if not self.frames:
+            if self.frame is None or not self.times:
+                raise RecordingError(
+                    f"{self.path}: no usable {self.kind} message on {self.topic} ({_why(rep)})"
+                )
+            span = self.tf.time_span(self.frame, self.base)
+            hint = "--sonar-offset" if self.kind == "sonar" else "--camera-offset"
+            raise RecordingError(
+                f"{self.path}: none of the {self.kind} frames on {self.topic} was imported "
+                f"({_why(rep)}, {rep.outside_tf} outside the TF span {_fmt_span(span)} of "
+                f"{self.base} -> {self.frame}; frame times [{self.times[0]:.3f}, "
+                f"{self.times[-1]:.3f}] s; check {hint} or the TF recording)"
+            )
+        if self.kind == "sonar":
+            assert self.geometry is not None
+            return AcousticPass(geometry=self.geometry, frames=self.frames)
+        return OpticalPass(camera=self.calib.camera, frames=self.frames)
 
 
 def _resolve_base(tf: TransformBuffer, frame: str, base: str | None, path: Path) -> str:
@@ -561,110 +693,6 @@ def _resolve_base(tf: TransformBuffer, frame: str, base: str | None, path: Path)
             "option or publish its transform"
         )
     return base if base is not None else tf.root_of(frame)
-
-
-def _poses(
-    tf: TransformBuffer, base: str, frame: str, times: np.ndarray, T_fix: np.ndarray
-) -> tuple[np.ndarray, np.ndarray]:
-    T, valid = tf.lookup(base, frame, times)
-    return T @ T_fix, valid
-
-
-def _sonar_axes(cfg: RosImportConfig, msgtype: str) -> str:
-    if cfg.sonar_axes != "auto":
-        return cfg.sonar_axes
-    return "projected" if msgtype == defs.PROJECTED_SONAR_IMAGE else "frd"
-
-
-def _build_acoustic(samples, rep: StreamReport, tf, cfg, msgtype, base, path):
-    kept, t = _ordered(samples, rep, cfg.sync.sonar_offset)
-    if not kept:
-        raise RecordingError(f"{path}: no decodable sonar frame on {rep.topic} ({_why(rep)})")
-    frame = (cfg.sonar_frame or kept[0].frame_id).lstrip("/")
-    base = _resolve_base(tf, frame, base, path)
-    T_fix = msgs.axes_transform(_sonar_axes(cfg, msgtype))
-    T, valid = _poses(tf, base, frame, t, T_fix)
-    rep.outside_tf += int((~valid).sum())
-    ap = math.radians(cfg.elevation_aperture_deg)
-    geometry: SonarGeometry | None = None
-    frames: list[SonarFrame] = []
-    for s, ts, Ti, ok in zip(kept, t, T, valid, strict=True):
-        if not ok:
-            continue
-        if msgtype == defs.RAW_DATA:
-            g = ping_geometry(s.payload, ap)
-            img = s.payload.image
-            img = img if img.dtype == np.uint8 else img.astype(np.float32)
-        else:
-            g = msgs.scan_geometry(s.payload, ap, msgtype.split("/")[-1])
-            img = s.payload.image
-        if geometry is None:
-            geometry = g
-        elif not same_geometry(geometry, g):
-            rep.geometry_changed += 1
-            continue
-        pose = validate_pose(Ti, path, f"sonar pose at t={ts:.6f}")
-        frames.append(SonarFrame(image=img, timestamp=float(ts), pose=pose, index=len(frames)))
-    if not frames:
-        span = tf.time_span(frame, base)
-        raise RecordingError(
-            f"{path}: none of the {len(kept)} sonar frame(s) on {rep.topic} has a pose: their "
-            f"times [{t[0]:.3f}, {t[-1]:.3f}] s lie outside the TF span {_fmt_span(span)} of "
-            f"{base} -> {frame} (check --sonar-offset, or the TF recording)"
-        )
-    rep.kept = len(frames)
-    rep.gaps = [(g.start, g.end) for g in find_gaps(t, rep.topic, cfg.sync.gap_factor)]
-    assert geometry is not None
-    return AcousticPass(geometry=geometry, frames=frames), frame, base
-
-
-def _build_optical(samples, rep, infos, tf, cfg, base, path, report):
-    kept, t = _ordered(samples, rep, cfg.sync.camera_offset)
-    if not kept:
-        raise RecordingError(f"{path}: no decodable camera frame on {rep.topic} ({_why(rep)})")
-    if not infos:
-        raise RecordingError(f"{path}: the camera info topic holds no message")
-    calib = msgs.camera_from_info(infos[0], f"{path} camera info", cfg.distortion)
-    k0 = msgs.camera_matrix(infos[0])
-    changed = sum(1 for m in infos[1:] if not np.array_equal(msgs.camera_matrix(m), k0))
-    if changed:
-        rep.note(f"{changed} CameraInfo message(s) differ from the first; the first is used")
-    report["camera_model"] = {
-        "distortion_model": calib.distortion_model,
-        "distortion": calib.distortion.tolist(),
-        "undistorted": calib.maps is not None,
-    }
-    frame = (cfg.camera_frame or kept[0].frame_id).lstrip("/")
-    base = _resolve_base(tf, frame, base, path)
-    T_fix = np.eye(4)
-    if cfg.camera_axes == "body":
-        T_fix[:3, :3] = msgs.BODY_FROM_OPTICAL
-    T, valid = _poses(tf, base, frame, t, T_fix)
-    rep.outside_tf += int((~valid).sum())
-    cam = calib.camera
-    frames: list[CameraFrame] = []
-    for s, ts, Ti, ok in zip(kept, t, T, valid, strict=True):
-        if not ok:
-            continue
-        img = s.payload
-        if img.shape[:2] != (cam.height, cam.width):
-            rep.geometry_changed += 1
-            rep.note(
-                f"image {img.shape[1]}x{img.shape[0]} at {ts:.6f} does not match CameraInfo "
-                f"{cam.width}x{cam.height}"
-            )
-            continue
-        pose = validate_pose(Ti, path, f"camera pose at t={ts:.6f}")
-        frames.append(CameraFrame(calib.apply(img), float(ts), pose, index=len(frames)))
-    if not frames:
-        span = tf.time_span(frame, base)
-        raise RecordingError(
-            f"{path}: none of the {len(kept)} camera frame(s) on {rep.topic} has a pose "
-            f"({_why(rep)}; TF span {_fmt_span(span)} of {base} -> {frame})"
-        )
-    rep.kept = len(frames)
-    rep.gaps = [(g.start, g.end) for g in find_gaps(t, rep.topic, cfg.sync.gap_factor)]
-    return OpticalPass(camera=cam, frames=frames), frame, base
 
 
 def _calibration(tf, cfg, frames_used, acoustic, optical, sonar_type) -> Calibration:
