@@ -110,6 +110,41 @@ def test_camera_encodings(bag, camera, encoding, storage):
     _check_exact(ds, truth, sonar=False)
 
 
+@pytest.mark.parametrize(
+    ("sonar", "storage"), [("projected", "mcap"), ("sonar_image", "sqlite3"), ("raw", "rosbag1")]
+)
+def test_frame_conventions_put_targets_where_they_are(bag, sonar, storage):
+    """A point target drawn per the message specifications projects back onto its pixel
+    through the imported poses and the package's sonar / OpenCV conventions."""
+    truth = bag(storage=storage, sonar=sonar, targets=True)
+    ds = _read(truth.path)
+    g = ds.acoustic.geometry
+    hits = 0
+    for f in ds.acoustic.frames:
+        if f.image.max() == 0:
+            continue  # the target is outside the fan at this time
+        p = np.linalg.inv(f.pose) @ np.append(truth.sonar_target, 1.0)
+        b = int(np.argmin(np.abs(g.beam_angles() - np.arctan2(p[1], p[0]))))
+        k = int(np.argmin(np.abs(g.ranges() - np.linalg.norm(p[:3]))))
+        assert np.unravel_index(np.argmax(f.image), f.image.shape) == (k, b)
+        hits += 1
+    assert hits >= 3
+    import torch
+
+    cam = ds.optical.camera
+    hits = 0
+    for f in ds.optical.frames:
+        if f.image.max() == 0:
+            continue
+        p = (np.linalg.inv(f.pose) @ np.append(truth.camera_target, 1.0))[:3]
+        uv, ok = cam.project(torch.tensor(p, dtype=torch.float64))
+        assert bool(ok)
+        u, v = (round(float(x)) for x in uv)
+        assert f.image[v, u].tolist() == [255, 255, 255]
+        hits += 1
+    assert hits >= 2
+
+
 def test_bag_without_message_definitions_uses_ours(tmp_path):
     """Old ROS 2 bags carry no definitions: the reader registers the standard + marine types."""
     truth = write_bag(tmp_path, BagSpec(storage="sqlite3", sonar="projected"))

@@ -57,6 +57,9 @@ class BagSpec:
     distortion: str = "plumb_bob"
     D: tuple[float, ...] = (0.0, 0.0, 0.0, 0.0, 0.0)
     sonar_16bit: bool = False
+    targets: bool = False
+    """Images are black but for one bright point target (sonar and camera each have one) put
+    where the message specifications say it appears: checks the frame conventions end to end."""
     shuffle_sonar_stamps: bool = False
     camera_frame: str = "camera_optical"
     extra_sonar_topic: bool = False
@@ -74,6 +77,9 @@ class BagTruth:
     camera_images: list[np.ndarray] = field(default_factory=list)
     camera_poses: list[np.ndarray] = field(default_factory=list)
     K: tuple[float, float, float, float] = (60.0, 62.0, 31.5, 23.5)
+    sonar_target: np.ndarray | None = None
+    """World point drawn into the sonar images (``targets=True``)."""
+    camera_target: np.ndarray | None = None
     size: tuple[int, int] = (64, 48)
 
 
@@ -198,6 +204,9 @@ def write_bag(dest: Path, spec: BagSpec, rng_seed: int = 0) -> BagTruth:
             dtype = np.uint16 if spec.sonar_16bit else np.uint8
             hi = 4000 if spec.sonar_16bit else 255
             img = rng.integers(0, hi, (n_r, n_b)).astype(dtype)
+            if spec.targets:
+                truth.sonar_target = _sonar_target(spec.sonar)
+                img = _draw_sonar_target(spec.sonar, float(t), truth.sonar_target, az, ranges)
             msg, mtype = _sonar_msg(store, ros1, spec, float(t), img, az, ranges, i)
             msgs.append((float(ts[i]), "/sonar/image", mtype, msg))  # received in order
             truth.sonar_images.append(img)
@@ -214,6 +223,9 @@ def write_bag(dest: Path, spec: BagSpec, rng_seed: int = 0) -> BagTruth:
             fix[:3, :3] = BODY_FROM_OPTICAL
         for t in tc:
             rgb = rng.integers(0, 256, (h, w, 3)).astype(np.uint8)
+            if spec.targets:
+                truth.camera_target = _camera_target()
+                rgb = _draw_camera_target(float(t), truth.camera_target, truth.K, (w, h))
             if spec.camera == "compressed":
                 import cv2
 
@@ -328,3 +340,51 @@ def _sonar_msg(store, ros1, spec, t, img, az, ranges, i):
         header=hdr, direction=1, data=np.frombuffer(raw, dtype=np.uint8)
     )
     return msg, "apl_msgs/msg/RawData"
+
+
+def _sonar_target(kind: str) -> np.ndarray:
+    """A world point in front of the sonar at t = 1 s, in that message type's frame axes."""
+    local = np.array([0.05, 0.3, 1.0]) if kind == "projected" else np.array([1.0, 0.3, 0.05])
+    return (wrist_pose(1.0) @ T_WRIST_SONAR @ np.append(local, 1.0))[:3]
+
+
+def _draw_sonar_target(kind, t, p_w, az, ranges) -> np.ndarray:
+    """The image a sonar publishing ``kind`` messages would show, from the specifications alone.
+
+    ``projected``: beams lie in the message frame's y-z plane with direction
+    (0, -sin a, cos a); the target falls in the beam nearest to its y-z direction.
+    ``frd`` (SonarImage, Oculus): azimuth is the rotation about z, positive towards +y.
+    """
+    p = np.linalg.inv(wrist_pose(t) @ T_WRIST_SONAR) @ np.append(p_w, 1.0)
+    img = np.zeros((ranges.size, az.size), np.uint8)
+    if kind == "projected":
+        dirs = np.stack([np.zeros_like(az), -np.sin(az), np.cos(az)], 1)
+        v = np.array([0.0, p[1], p[2]])
+        b = int(np.argmax(dirs @ (v / np.linalg.norm(v))))
+        a_t = np.arccos(np.clip(dirs[b] @ (v / np.linalg.norm(v)), -1, 1))
+    else:
+        a = np.arctan2(p[1], p[0])
+        b = int(np.argmin(np.abs(az - a)))
+        a_t = abs(az[b] - a)
+    r = np.linalg.norm(p[:3])
+    k = int(np.argmin(np.abs(ranges - r)))
+    if a_t < np.diff(az).mean() and abs(ranges[k] - r) < 0.05:  # inside the fan
+        img[k, b] = 255
+    return img
+
+
+def _camera_target() -> np.ndarray:
+    return (wrist_pose(1.0) @ T_WRIST_CAMERA @ np.array([0.05, -0.03, 0.5, 1.0]))[:3]
+
+
+def _draw_camera_target(t, p_w, K, size) -> np.ndarray:
+    """OpenCV pinhole projection of ``p_w`` from the optical TF frame (x right, y down)."""
+    fx, fy, cx, cy = K
+    w, h = size
+    p = np.linalg.inv(wrist_pose(t) @ T_WRIST_CAMERA) @ np.append(p_w, 1.0)
+    img = np.zeros((h, w, 3), np.uint8)
+    if p[2] > 0:
+        u, v = round(fx * p[0] / p[2] + cx), round(fy * p[1] / p[2] + cy)
+        if 0 <= u < w and 0 <= v < h:
+            img[v, u] = 255
+    return img
