@@ -301,20 +301,24 @@ def decode_image(msg: Any, where: str) -> np.ndarray:
         raise RecordingError(
             f"{where}: image {w}x{h} with step {step} needs {step * h} bytes, has {raw.size}"
         )
-    img = raw[: step * h].reshape(h, step)[:, : w * c].reshape(h, w, c)
-    if enc in ("rgb8",):
-        return img.copy()
-    if enc in ("bgr8", "8uc3"):
-        return img[..., ::-1].copy()
-    if enc == "rgba8":
-        return img[..., :3].copy()
-    if enc == "bgra8":
-        return img[..., 2::-1].copy()
-    if enc in _BAYER:
-        import cv2
+    rows = raw[: step * h].reshape(h, step)
+    if step != w * c:
+        rows = rows[:, : w * c]
+    img = np.ascontiguousarray(rows).reshape(h, w, c)  # (a copy only if rows are padded)
+    if enc == "rgb8":
+        return img.copy() if np.shares_memory(img, raw) else img
+    import cv2  # its colour conversions are several times faster than numpy's strided copies
 
-        return cv2.cvtColor(np.ascontiguousarray(img[..., 0]), getattr(cv2, _BAYER[enc]))
-    return np.repeat(img, 3, axis=2)
+    codes = {
+        "bgr8": cv2.COLOR_BGR2RGB,
+        "8uc3": cv2.COLOR_BGR2RGB,
+        "rgba8": cv2.COLOR_RGBA2RGB,
+        "bgra8": cv2.COLOR_BGRA2RGB,
+        "mono8": cv2.COLOR_GRAY2RGB,
+        "8uc1": cv2.COLOR_GRAY2RGB,
+    }
+    code = getattr(cv2, _BAYER[enc]) if enc in _BAYER else codes[enc]
+    return cv2.cvtColor(img if c > 1 else img[..., 0], code)
 
 
 def decode_compressed_image(msg: Any, where: str) -> np.ndarray:
