@@ -218,6 +218,55 @@ def test_read_oculus_with_trajectory(tmp_path):
         oc.read_oculus(p)
 
 
+@pytest.mark.filterwarnings("ignore::UserWarning")
+@settings(
+    max_examples=40, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture]
+)
+@given(
+    rows=st.lists(
+        st.tuples(
+            st.one_of(st.none(), st.floats(), st.text(max_size=3)),
+            st.one_of(st.binary(max_size=300), st.integers(), st.none()),
+        ),
+        max_size=5,
+    )
+)
+def test_fuzz_v2_logs(tmp_path, rows):
+    import sqlite3
+
+    p = tmp_path / "g.oculus"
+    p.unlink(missing_ok=True)
+    con = sqlite3.connect(p)
+    con.execute("CREATE TABLE data (id INTEGER PRIMARY KEY, timestamp, payload BLOB)")
+    good = _ping(2, n_r=3, n_b=3)[0]
+    con.executemany("INSERT INTO data (timestamp, payload) VALUES (?, ?)", [*rows, (1.0, good)])
+    con.commit()
+    con.close()
+    log = oc.read_oculus_log(p)  # the one good row always decodes
+    assert len(log.pings) >= 1 and np.all(np.isfinite(log.times))
+
+
+def test_cli_imports_an_oculus_log(tmp_path):
+    from sonar_mast3r.cli.main import main
+    from sonar_mast3r.io.native import read_native
+
+    p = tmp_path / "e.oculus"
+    items = _items(4)
+    oc.write_oculus_log_v1(p, items)
+    out = tmp_path / "ds"
+    with pytest.raises(SystemExit) as exc:
+        main(["import", str(p), "--out", str(out)])
+    assert exc.value.code == 2  # no poses: a clear error, nothing written
+    assert not out.exists()
+    with pytest.raises(SystemExit) as exc:
+        main(["import", str(p), "--out", str(out), "--identity-poses"])
+    assert exc.value.code in (0, None)
+    ds = read_native(out)
+    assert len(ds.acoustic.frames) == 4
+    for f, (_, m) in zip(ds.acoustic.frames, items, strict=True):
+        np.testing.assert_array_equal(f.image, oc.parse_ping(m).image)
+
+
 def test_corpus_replays():
     """Every corpus file either decodes (``ok_*``) or raises RecordingError (``err_*``)."""
     files = sorted(CORPUS.glob("*"))

@@ -76,6 +76,9 @@ def test_round_trip_all_storage_formats(bag, storage):
     assert rep["base_frame"] == "world"
     assert rep["frames"] == {"sonar": "sonar", "camera": "camera_optical"}
     assert rep["sonar"]["kept"] == 10 and rep["sonar"]["outside_tf"] == 0
+    spans = rep["time_spans"]
+    assert spans["sonar"]["frames"] == [truth.sonar_t[0], truth.sonar_t[-1]]
+    assert spans["overlap_s"] == pytest.approx(truth.camera_t[-1] - truth.camera_t[0])
     info = inspect_recording(truth.path)
     assert {t.topic for t in info.topics} >= {"/tf", "/tf_static", "/sonar/image"}
 

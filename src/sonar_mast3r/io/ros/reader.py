@@ -513,6 +513,18 @@ def read_recording(
             optical = ds_pass
     report["base_frame"] = base
     report["frames"] = frames_used
+    spans = {}
+    for st in streams.values():
+        a, b = st.tf.time_span(st.frame, st.base)
+        spans[st.kind] = {
+            "frames": [st.frames[0].timestamp, st.frames[-1].timestamp],
+            "tf": [a, b] if math.isfinite(a) else None,  # None: a static path, valid always
+        }
+    if len(spans) == 2:  # how long both sensors saw the scene together
+        lo = max(s["frames"][0] for s in spans.values())
+        hi = min(s["frames"][1] for s in spans.values())
+        spans["overlap_s"] = max(hi - lo, 0.0)
+    report["time_spans"] = spans
     calib_out = Calibration()
     if cfg.wrist_frame is not None:
         calib_out = _calibration(
