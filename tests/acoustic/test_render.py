@@ -1,0 +1,126 @@
+"""Depth rendering on analytic grids (plane, box) with known answers, pinhole and fisheye."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from sonar_mast3r.acoustic.render import DepthRenderer, render_depth, skip_table
+from sonar_mast3r.io.camera import FisheyeCamera, PinholeCamera
+from sonar_mast3r.io.grid import OccupancyGrid
+
+V = 0.05
+ORIGIN = np.array([-1.0, -1.0, -0.5])
+
+
+def plane_grid() -> tuple[OccupancyGrid, float]:
+    """A one-voxel slab whose top face is at z_top."""
+    occ = np.zeros((40, 40, 30), dtype=bool)
+    occ[:, :, 6] = True
+    return OccupancyGrid(occ, ORIGIN.copy(), V), ORIGIN[2] + 7 * V
+
+
+def looking_down(height: float) -> np.ndarray:
+    T = np.eye(4)
+    T[:3, :3] = np.diag([1.0, -1.0, -1.0])  # camera z -> world -z
+    T[:3, 3] = [0.013, -0.021, height]
+    return T
+
+
+PINHOLE = PinholeCamera(64, 48, 40.0, 40.0, 31.5, 23.5)
+FISHEYE = FisheyeCamera(64, 64, 22.0, 22.0, 31.5, 31.5, (0.05, -0.01, 0.0, 0.0))
+
+
+@pytest.mark.parametrize("camera", [PINHOLE, FISHEYE], ids=["pinhole", "fisheye"])
+def test_plane_depth_ray_length_and_z(camera):
+    grid, z_top = plane_grid()
+    T = looking_down(0.62)
+    h = 0.62 - z_top
+    rays = camera.rays(dtype=torch.float64).numpy()
+    truth = h / np.clip(rays[..., 2], 1e-9, None)
+    hit = T[:3, 3] + truth[..., None] * (rays @ T[:3, :3].T)
+    down = (rays[..., 2] > 0.2) & np.all(np.abs(hit[..., :2]) < 0.95, axis=-1)  # lands in grid
+    assert down.sum() > 1000
+    d = render_depth(grid, camera, T).numpy()
+    assert d.dtype == np.float32 and d.shape == (camera.height, camera.width)
+    # voxel-step sampling: the first sample inside the slab lies within one step of entry
+    assert np.all(d[down] >= truth[down] - 1e-4)
+    assert np.all(d[down] < truth[down] + V + 1e-4)
+    assert np.allclose(d[down] / V, np.round(d[down] / V), atol=1e-3)  # t_k = k v
+    sub = render_depth(grid, camera, T, subvoxel=True).numpy()
+    np.testing.assert_allclose(sub[down], truth[down], atol=1e-4)
+    z = render_depth(grid, camera, T, subvoxel=True, z_depth=True).numpy()
+    np.testing.assert_allclose(z[down], h, atol=1e-4)
+
+
+def test_box_front_face_and_misses():
+    occ = np.zeros((40, 40, 30), dtype=bool)
+    occ[18:22, 18:22, 10:14] = True  # box x,y in [-0.1, 0.1), z in [0.0, 0.2)
+    grid = OccupancyGrid(occ, ORIGIN.copy(), V)
+    T = looking_down(0.8)  # camera above the box
+    d = render_depth(grid, PINHOLE, T, subvoxel=True, z_depth=True).numpy()
+    rays = PINHOLE.rays(dtype=torch.float64).numpy()
+    # points of each ray every 1 mm of z from the top face (z-depth 0.6) to the bottom (0.8)
+    zs = np.linspace(0.6, 0.8, 201)[:, None, None, None]
+    p = T[:3, 3] + zs / rays[..., 2:3] * (rays @ T[:3, :3].T)
+    in_box = np.all(np.abs(p[..., :2]) < 0.1, axis=-1)
+    # voxel-step sampling (one sample per 5 cm of ray) cannot miss a ray that stays in the
+    # box for more than one step below the top face
+    inside = in_box[0] & (in_box.sum(0) * 1e-3 / rays[..., 2] > 1.2 * V)
+    outside = ~in_box.any(0)
+    assert inside.sum() > 20 and outside.sum() > 100
+    np.testing.assert_allclose(d[inside], 0.6, atol=1e-4)
+    assert np.all(np.isnan(d[outside]))
+
+
+def test_max_range_and_empty_grid():
+    grid, _ = plane_grid()
+    T = looking_down(0.62)
+    assert np.isnan(render_depth(grid, PINHOLE, T, max_range=0.2).numpy()).all()
+    empty = OccupancyGrid(np.zeros((4, 4, 4), bool), ORIGIN.copy(), V)
+    assert np.isnan(render_depth(empty, PINHOLE, T).numpy()).all()
+
+
+def test_batched_poses_equal_single():
+    grid, _ = plane_grid()
+    Ts = np.stack([looking_down(0.5), looking_down(0.7)])
+    r = DepthRenderer(grid, PINHOLE)
+    both = r.render(Ts).numpy()
+    assert both.shape == (2, 48, 64)
+    np.testing.assert_array_equal(both[1], r.render(Ts[1]).numpy())
+
+
+def test_skip_table_never_jumps_over_occupied():
+    rng = np.random.default_rng(3)
+    occ = rng.random((20, 20, 20)) > 0.97
+    s = skip_table(occ)
+    assert np.all(s[occ] == 0) and np.all(s[~occ] >= 1)
+    # brute force: within s voxel steps (any direction) of a free voxel there is no occupied
+    # voxel centre closer than (s - 1) voxels... i.e. s <= distance - sqrt(3) + 1
+    from scipy.ndimage import distance_transform_edt
+
+    dist = distance_transform_edt(~occ)
+    free = ~occ
+    assert np.all(s[free] <= np.maximum(1, dist[free] - np.sqrt(3) + 1e-9))
+
+
+def test_matches_brute_force_sampling():
+    rng = np.random.default_rng(0)
+    occ = rng.random((30, 30, 20)) > 0.985
+    grid = OccupancyGrid(occ, ORIGIN.copy(), V)
+    cam = PinholeCamera(24, 16, 14.0, 14.0, 11.5, 7.5)
+    T = looking_down(0.55)
+    T[:3, :3] = T[:3, :3] @ np.array(
+        [[1, 0, 0], [0, np.cos(0.4), -np.sin(0.4)], [0, np.sin(0.4), np.cos(0.4)]]
+    )
+    d = render_depth(grid, cam, T).numpy()
+    rays = cam.rays(dtype=torch.float64).numpy().reshape(-1, 3) @ T[:3, :3].T
+    k = np.arange(1, 200)[:, None, None] * V
+    pts = T[:3, 3] + k * rays[None]
+    ijk = np.floor((pts - ORIGIN) / V).astype(int)
+    ok = np.all((ijk >= 0) & (ijk < occ.shape), axis=-1)
+    hit = np.zeros(ok.shape, bool)
+    hit[ok] = occ[tuple(ijk[ok].T)]
+    first = np.where(hit.any(0), (hit.argmax(0) + 1) * V, np.nan)
+    np.testing.assert_allclose(d.reshape(-1), first, atol=1e-5)
