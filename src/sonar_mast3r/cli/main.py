@@ -17,7 +17,15 @@ from sonar_mast3r import __version__
 from sonar_mast3r.errors import SonarMast3rError
 
 #: Modules of :mod:`sonar_mast3r.cli` whose ``register`` adds commands, in --help order.
-COMMAND_MODULES: tuple[str, ...] = ("importer", "dataset", "acoustic", "checkpoint", "evaluate")
+COMMAND_MODULES: tuple[str, ...] = (
+    "importer",
+    "dataset",
+    "acoustic",
+    "checkpoint",
+    "run",
+    "evaluate",
+    "simulate",
+)
 
 app = typer.Typer(
     name="sonar-mast3r",

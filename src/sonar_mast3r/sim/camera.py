@@ -211,7 +211,7 @@ class CameraRenderer:
         key = round(float(ntu), 6)
         if key not in self._media:
             iop = water_iop(key, self.cfg.water, self.cfg.optics)
-            lut = backscatter_lut(self.camera, iop, self.cfg.lamp, self.cfg.optics, "cpu")
+            lut = backscatter_lut(self.camera, iop, self.cfg.lamp, self.cfg.optics)
             self._media[key] = Medium(iop, lut, ambient_kd(iop, self.cfg.ambient))
         return self._media[key]
 
@@ -226,7 +226,7 @@ class CameraRenderer:
         att = np.exp(-iop.c[None, None, :] * z[..., None])
         D = J * att
         Fs = forward_scatter(J.astype(np.float32), z, iop, self.cfg.optics, self.camera.fx)
-        B = medium.lut.sample(torch.from_numpy(z)).numpy()
+        B = medium.lut.sample(z)
         # ambient veil seen from the camera's depth (taken at the mean hit depth)
         amb_cam = amb_level * np.exp(-medium.kd * float(np.median(gb.ambient[..., 1])))
         A = (iop.b / iop.c) * amb_cam / math.pi * (1 - att)

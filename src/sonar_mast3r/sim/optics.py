@@ -11,8 +11,6 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
-import torch
-import torch.nn.functional as F  # noqa: N812
 
 from sonar_mast3r.sim.config import AmbientConfig, LampConfig, OpticsConfig, WaterConfig
 
@@ -58,9 +56,9 @@ def water_iop(ntu: float, water: WaterConfig, optics: OpticsConfig) -> WaterIOP:
     )
 
 
-def hg_phase(cos_theta: torch.Tensor, g: float) -> torch.Tensor:
+def hg_phase(cos_theta: np.ndarray, g: float) -> np.ndarray:
     """Henyey-Greenstein phase function (1/sr), normalised over the sphere."""
-    return (1 - g * g) / (4 * math.pi * (1 + g * g - 2 * g * cos_theta).clamp_min(1e-12) ** 1.5)
+    return (1 - g * g) / (4 * math.pi * np.maximum(1 + g * g - 2 * g * cos_theta, 1e-12) ** 1.5)
 
 
 def lamp_irradiance(
@@ -91,73 +89,83 @@ def lamp_irradiance(
 class BackscatterLUT:
     """Lamp backscatter radiance B(pixel, z) on a coarse pixel grid (spec 2.1)."""
 
-    table: torch.Tensor
-    """(1, 3, R, Hc, Wc) radiance for ranges log-spaced in [r0, r1]."""
+    table: np.ndarray
+    """(Hc, Wc, R, 3) float32 radiance for ranges log-spaced in [r0, r1]."""
     r0: float
     r1: float
     width: int
     height: int
 
-    def sample(self, depth: torch.Tensor) -> torch.Tensor:
-        """Backscatter (H, W, 3) accumulated up to the ray length ``depth`` (H, W)."""
-        H, W = depth.shape
-        dev, dt = depth.device, self.table.dtype
-        v, u = torch.meshgrid(
-            torch.linspace(-1, 1, H, device=dev, dtype=dt),
-            torch.linspace(-1, 1, W, device=dev, dtype=dt),
-            indexing="ij",
-        )
-        z = depth.to(dt).clamp(self.r0, self.r1)
-        q = (torch.log(z) - math.log(self.r0)) / (math.log(self.r1) - math.log(self.r0)) * 2 - 1
-        grid = torch.stack((u, v, q), -1)[None, None]
-        out = F.grid_sample(self.table, grid, mode="bilinear", align_corners=True)
-        return out[0, :, 0].permute(1, 2, 0)
+    def __post_init__(self) -> None:
+        Hc, Wc, R, _ = self.table.shape
+        # static per-pixel bilinear weights onto the coarse grid (grid nodes span the image)
+        fu = np.arange(self.width) * (Wc - 1) / max(self.width - 1, 1)
+        fv = np.arange(self.height) * (Hc - 1) / max(self.height - 1, 1)
+        iu = np.minimum(fu.astype(np.int64), Wc - 2)
+        iv = np.minimum(fv.astype(np.int64), Hc - 2)
+        au, av = (fu - iu).astype(np.float32), (fv - iv).astype(np.float32)
+        base = (iv[:, None] * Wc + iu[None, :]) * R
+        self._corners = [
+            (base, (1 - av)[:, None] * (1 - au)[None, :]),
+            (base + R, (1 - av)[:, None] * au[None, :]),
+            (base + Wc * R, av[:, None] * (1 - au)[None, :]),
+            (base + (Wc + 1) * R, av[:, None] * au[None, :]),
+        ]
+        self._flat = self.table.reshape(-1, 3)
+
+    def sample(self, depth: np.ndarray) -> np.ndarray:
+        """Backscatter (H, W, 3) float32 accumulated up to the ray length ``depth`` (H, W)."""
+        R = self.table.shape[2]
+        z = np.clip(np.nan_to_num(depth, nan=self.r1, posinf=self.r1), self.r0, self.r1)
+        q = (np.log(z) - math.log(self.r0)) / (math.log(self.r1) - math.log(self.r0)) * (R - 1)
+        k = np.minimum(q.astype(np.int64), R - 2)
+        f = (q - k).astype(np.float32)[..., None]
+        out = np.zeros((*depth.shape, 3), np.float32)
+        for base, w in self._corners:  # four spatial corners x two ranges
+            idx = base + k
+            out += w[..., None] * (self._flat[idx] * (1 - f) + self._flat[idx + 1] * f)
+        return out
 
 
 def backscatter_lut(
-    camera, iop: WaterIOP, lamp: LampConfig, optics: OpticsConfig, device="cpu"
+    camera, iop: WaterIOP, lamp: LampConfig, optics: OpticsConfig, n_steps: int = 160
 ) -> BackscatterLUT:
-    """Integrate ``b p(theta) E_lamp(s) exp(-c s) ds`` along coarse pixel rays (spec 2.1)."""
+    """Integrate ``b p(theta) E_lamp(s) exp(-c s) ds`` along coarse pixel rays (spec 2.1),
+    trapezoid rule on ``n_steps`` log-spaced distances, then sampled at the LUT ranges."""
+    import torch
+
     Wc, Hc = optics.backscatter_lut_grid
     R = optics.backscatter_lut_ranges
     r0, r1 = 0.02, 3.0
-    dt = torch.float32
-    us = torch.linspace(0, camera.width - 1, Wc, dtype=dt, device=device)
-    vs = torch.linspace(0, camera.height - 1, Hc, dtype=dt, device=device)
-    vv, uu = torch.meshgrid(vs, us, indexing="ij")
-    rays = camera.unproject(torch.stack((uu, vv), -1))  # (Hc, Wc, 3)
-    s = torch.cat([torch.zeros(1), torch.logspace(math.log10(0.002), math.log10(r1), 384)]).to(
-        device=device, dtype=dt
-    )
+    us = np.linspace(0, camera.width - 1, Wc)
+    vs = np.linspace(0, camera.height - 1, Hc)
+    vv, uu = np.meshgrid(vs, us, indexing="ij")
+    uv = torch.from_numpy(np.stack((uu, vv), -1))
+    rays = camera.unproject(uv).numpy().astype(np.float32)  # (Hc, Wc, 3)
+    s = np.concatenate([[0.0], np.geomspace(0.002, r1, n_steps)]).astype(np.float32)
     pts = rays[None] * s[:, None, None, None]  # (S, Hc, Wc, 3)
-    b = torch.as_tensor(iop.b, dtype=dt, device=device)
-    c = torch.as_tensor(iop.c, dtype=dt, device=device)
-    rgb = torch.as_tensor(lamp.rgb, dtype=dt, device=device)
-    c_ill = torch.as_tensor(iop.c_ill, dtype=dt, device=device)
-    integrand = torch.zeros((*pts.shape[:-1], 3), dtype=dt, device=device)
-    for off in lamp.offsets_m:
-        w = pts - torch.as_tensor(off, dtype=dt, device=device)
-        r = w.norm(dim=-1).clamp_min(1e-6)
-        pattern = (w[..., 2] / r).clamp_min(0.0) ** lamp.beam_exponent
-        cos_s = -(w * rays[None]).sum(-1) / r  # light direction . (towards the camera)
+    rgb = np.asarray(lamp.rgb, np.float32)
+    c_ill = np.asarray(iop.c_ill, np.float32)
+    integrand = np.zeros((*pts.shape[:-1], 3), np.float32)
+    for off in lamp.offsets_m:  # two lamps
+        w = pts - np.asarray(off, np.float32)
+        r = np.maximum(np.linalg.norm(w, axis=-1), 1e-6)
+        pattern = np.maximum(w[..., 2] / r, 0.0) ** lamp.beam_exponent
+        cos_s = -np.einsum("shwk,hwk->shw", w, rays) / r  # light direction . (to the camera)
         phase = hg_phase(cos_s, iop.g)
-        e = (pattern * phase / (r * r))[..., None] * rgb * torch.exp(-c_ill * r[..., None])
-        integrand = integrand + e
-    integrand = integrand * b * torch.exp(-c * s[:, None, None, None])
-    ds = (s[1:] - s[:-1])[:, None, None, None]
-    cum = torch.cat(
-        [
-            torch.zeros_like(integrand[:1]),
-            torch.cumsum(0.5 * (integrand[1:] + integrand[:-1]) * ds, 0),
-        ]
+        integrand += (pattern * phase / (r * r))[..., None] * rgb * np.exp(-c_ill * r[..., None])
+    integrand *= np.asarray(iop.b, np.float32) * np.exp(
+        -np.asarray(iop.c, np.float32) * s[:, None, None, None]
     )
-    rq = torch.logspace(math.log10(r0), math.log10(r1), R, dtype=torch.float64).numpy()
-    idx = np.clip(np.searchsorted(s.cpu().numpy(), rq) - 1, 0, len(s) - 2)
-    s_np = s.cpu().numpy()
-    frac = torch.as_tensor((rq - s_np[idx]) / (s_np[idx + 1] - s_np[idx]), dtype=dt, device=device)
-    idx_t = torch.as_tensor(idx, device=device)
-    tab = cum[idx_t] * (1 - frac[:, None, None, None]) + cum[idx_t + 1] * frac[:, None, None, None]
-    table = tab.permute(3, 0, 1, 2)[None].contiguous()  # (1, 3, R, Hc, Wc)
+    ds = (s[1:] - s[:-1])[:, None, None, None]
+    cum = np.concatenate(
+        [np.zeros_like(integrand[:1]), np.cumsum(0.5 * (integrand[1:] + integrand[:-1]) * ds, 0)]
+    )
+    rq = np.geomspace(r0, r1, R)
+    idx = np.clip(np.searchsorted(s, rq) - 1, 0, len(s) - 2)
+    frac = ((rq - s[idx]) / (s[idx + 1] - s[idx])).astype(np.float32)[:, None, None, None]
+    tab = cum[idx] * (1 - frac) + cum[idx + 1] * frac  # (R, Hc, Wc, 3)
+    table = np.ascontiguousarray(tab.transpose(1, 2, 0, 3))  # (Hc, Wc, R, 3)
     return BackscatterLUT(table, r0, r1, camera.width, camera.height)
 
 

@@ -292,14 +292,20 @@ def _cargo_net(rng: np.random.Generator) -> trimesh.Trimesh:
     bumps = rng.uniform(0.0, 0.02, size=X.shape)
     Z = 0.0045 + bumps * (np.abs(X) < 0.14) * (np.abs(Y) < 0.11)
     P = np.stack([X, Y, Z], -1)
-    parts = []
+    rk = 0.0045
+    knots, ropes = [], {(1, 0): [], (0, 1): []}
     for i in range(nx + 1):
         for j in range(ny + 1):
-            parts.append(trimesh.creation.icosphere(1, radius=0.0045).apply_translation(P[i, j]))
-            for di, dj in ((1, 0), (0, 1)):
+            knots.append(trimesh.creation.icosphere(1, radius=rk).apply_translation(P[i, j]))
+            for di, dj in ropes:
                 if i + di <= nx and j + dj <= ny:
-                    seg = np.stack([P[i, j], P[i + di, j + dj]])
-                    parts.append(trimesh.creation.cylinder(rr, segment=seg, sections=8))
+                    a, b = P[i, j], P[i + di, j + dj]
+                    u = (b - a) / np.linalg.norm(b - a)
+                    # ropes end inside the knots so same-direction ropes never touch: each
+                    # group is a set of disjoint solids, three unions instead of hundreds
+                    seg = np.stack([a + 0.6 * rk * u, b - 0.6 * rk * u])
+                    ropes[(di, dj)].append(trimesh.creation.cylinder(rr, segment=seg, sections=8))
+    parts = [trimesh.util.concatenate(g) for g in (knots, *ropes.values())]
     m = _union(parts)
     return m.apply_translation((0, 0, -m.bounds[0, 2]))
 

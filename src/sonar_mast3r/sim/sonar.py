@@ -13,11 +13,11 @@ aperture (elevation = atan2(z, hypot(x, y))). Output: polar (n_ranges, n_beams),
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.ndimage import convolve1d, gaussian_filter1d
 
 from sonar_mast3r.io.sonar import SonarGeometry
 from sonar_mast3r.sim.config import SimConfig, SonarConfig
@@ -100,6 +100,10 @@ class SonarRenderer:
         self.mu = np.array([10 ** (MATERIALS[m]["mu_db"] / 10) for m in MATERIAL_NAMES])
         self.spec = np.array([MATERIALS[m]["spec"] for m in MATERIAL_NAMES])
         self.az_kernel = self._azimuth_kernel()
+        sig = max(sc.range_psf_bins, 1e-3)
+        half = max(1, math.ceil(3 * sig))
+        rk = np.exp(-0.5 * (np.arange(-half, half + 1) / sig) ** 2)
+        self._range_kernel = rk / rk.sum()
         r = self.geometry.ranges()
         self.tvg = (r**2 * np.exp(4 * self.alpha_np * r)).astype(np.float64)
         dev = np.random.default_rng([cfg.seed, 104729])  # the "device": fixed per seed
@@ -144,9 +148,18 @@ class SonarRenderer:
         return max(lvl, 1e-30) / target
 
     def _blur(self, inten: np.ndarray) -> np.ndarray:
-        sc = self.cfg.sonar
-        inten = gaussian_filter1d(inten, sc.range_psf_bins, axis=0, mode="constant")
-        return convolve1d(inten, self.az_kernel, axis=1, mode="constant")
+        """Range PSF (Gaussian along rows) then the azimuth beam pattern (along columns)."""
+        import cv2
+
+        k = self._range_kernel
+        out = cv2.sepFilter2D(
+            inten.astype(np.float32),
+            -1,
+            self.az_kernel.astype(np.float32),
+            k.astype(np.float32),
+            borderType=cv2.BORDER_CONSTANT,
+        )
+        return out.astype(np.float64)
 
     # ------------------------------------------------------------------ physics
 
@@ -216,24 +229,34 @@ class SonarRenderer:
         """Texture, noise, near-field ring-down, gain/gamma -> uint8 polar image (spec 4.4)."""
         sc = self.cfg.sonar
         nz = sc.noise
-        inten = ping.intensity.astype(np.float64)
-        nu = np.where(ping.object_fraction > 0.5, nz.k_nu_object, nz.k_nu_floor)
-        inten = inten * rng.gamma(nu, 1.0 / nu)
+        inten = ping.intensity.astype(np.float32)
+        obj = ping.object_fraction > 0.5
+        tex = rng.standard_gamma(nz.k_nu_floor, size=inten.shape, dtype=np.float32)
+        tex /= nz.k_nu_floor
+        if obj.any():
+            tex[obj] = rng.standard_gamma(nz.k_nu_object, size=int(obj.sum()), dtype=np.float32)
+            tex[obj] /= nz.k_nu_object
+        inten = inten * tex
         if nz.mult_sigma > 0:
-            inten = inten * np.clip(1 + nz.mult_sigma * rng.standard_normal(inten.shape), 0, None)
+            m = 1 + nz.mult_sigma * rng.standard_normal(inten.shape, dtype=np.float32)
+            inten = inten * np.clip(m, 0, None)
         floor_I = self.I_ref * (sc.floor_level_at_1m / 255.0) ** (1 / sc.gamma)
         # Rayleigh electronic noise: constant before TVG, so it rises with range after it
-        noise = (nz.add_sigma**2) * floor_I / self.tvg[self.geometry.ranges().searchsorted(1.0)]
-        inten = inten + noise * self.tvg[:, None] * rng.exponential(1.0, inten.shape)
-        r = self.geometry.ranges()[:, None]
-        jitter = 1 + 0.05 * rng.standard_normal(sc.n_beams)
-        nf = (
-            sc.nearfield_amp
-            * self.I_ref
-            * np.exp(-np.clip(r - sc.nearfield_r0, 0, None) / sc.nearfield_decay_m)
-        )
-        nf = nf * (r < 0.15) * (self.nf_gain * jitter)[None, :]
-        inten = inten + nf * rng.exponential(1.0, inten.shape)
+        r = self.geometry.ranges()
+        noise = (nz.add_sigma**2) * floor_I / self.tvg[r.searchsorted(1.0)]
+        expo = rng.standard_exponential(inten.shape, dtype=np.float32)
+        inten = inten + (noise * self.tvg[:, None]).astype(np.float32) * expo
+        near = int(r.searchsorted(0.15))
+        if near > 0 and sc.nearfield_amp > 0:
+            jitter = 1 + 0.05 * rng.standard_normal(sc.n_beams)
+            rn = r[:near, None]
+            nf = (
+                sc.nearfield_amp
+                * self.I_ref
+                * np.exp(-np.clip(rn - sc.nearfield_r0, 0, None) / sc.nearfield_decay_m)
+            )
+            nf = nf * (self.nf_gain * jitter)[None, :]
+            inten[:near] += (nf * rng.standard_exponential((near, sc.n_beams))).astype(np.float32)
         y = 255.0 * np.clip((sc.gain / 10.0) * inten / self.I_ref, 0, None) ** sc.gamma
         return np.clip(np.round(y), 0, 255).astype(np.uint8)
 
@@ -246,28 +269,57 @@ def polar_to_fan(polar: np.ndarray, geometry: SonarGeometry) -> np.ndarray:
     """Oculus-style cartesian fan image (row 0 = far edge, +y to the right) of a polar image,
     by bilinear ``cv2.remap`` (used for contact sheets when the acoustic geometry module is
     absent)."""
-    try:
-        import torch
-
-        from sonar_mast3r.acoustic.geometry import polar_to_cartesian
-
-        fan = polar_to_cartesian(torch.from_numpy(np.asarray(polar))[None], geometry)[0]
-        return np.clip(np.round(fan.numpy()), 0, 255).astype(np.uint8)
-    except ImportError:
-        pass
     import cv2
 
+    mx, my = _fan_maps(geometry)
+    return cv2.remap(np.asarray(polar), mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT)
+
+
+def _fan_maps(geometry: SonarGeometry) -> tuple[np.ndarray, np.ndarray]:
+    """float32 (beam, bin) source maps of the cartesian fan: the acoustic module's when present
+    (one convention for the whole project), else computed here; memoised per geometry."""
+    return _fan_maps_cached(
+        geometry.min_range,
+        geometry.max_range,
+        geometry.n_beams,
+        geometry.n_ranges,
+        geometry.azimuth_fov,
+        geometry.cartesian_width,
+    )
+
+
+@functools.lru_cache(maxsize=8)
+def _fan_maps_cached(min_range, max_range, n_beams, n_ranges, fov, cart_width):
+    geometry = SonarGeometry(
+        min_range=min_range,
+        max_range=max_range,
+        n_beams=n_beams,
+        n_ranges=n_ranges,
+        azimuth_fov=fov,
+        cartesian_width=cart_width,
+    )
+    try:
+        from sonar_mast3r.acoustic.geometry import polar_to_cartesian_maps
+
+        bx, by = polar_to_cartesian_maps(geometry)
+        mx, my = np.asarray(bx, np.float32), np.asarray(by, np.float32)
+    except ImportError:
+        H, W = geometry.cartesian_shape()
+        rr = geometry.range_resolution
+        j, i = np.meshgrid(np.arange(W), np.arange(H))
+        x, y = (j - (W - 1) / 2) * rr, (H - i) * rr
+        rng_, az = np.hypot(x, y), np.arctan2(x, y)
+        beams = geometry.beam_angles()
+        mx = np.interp(az, beams, np.arange(len(beams))).astype(np.float32)
+        my = (rng_ / rr - 0.5).astype(np.float32)
+    inside = _fan_inside(geometry)
+    mx = np.where(inside, mx, -10).astype(np.float32)
+    my = np.where(inside, my, -10).astype(np.float32)
+    return mx, my
+
+
+def _fan_inside(geometry: SonarGeometry) -> np.ndarray:
     H, W = geometry.cartesian_shape()
-    rr = geometry.range_resolution
     j, i = np.meshgrid(np.arange(W), np.arange(H))
-    x = (j - (W - 1) / 2) * rr
-    y = (H - i) * rr
-    rng_ = np.hypot(x, y)
-    az = np.arctan2(x, y)
-    beams = geometry.beam_angles()
-    col = np.interp(az, beams, np.arange(len(beams)), left=-10, right=-10)
-    row = rng_ / rr - 0.5
-    inside = (np.abs(az) <= geometry.azimuth_fov / 2) & (rng_ <= geometry.max_range)
-    col = np.where(inside, col, -10).astype(np.float32)
-    row = np.where(inside, row, -10).astype(np.float32)
-    return cv2.remap(polar, col, row, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT)
+    x, y = j - (W - 1) / 2, H - i
+    return (np.abs(np.arctan2(x, y)) <= geometry.azimuth_fov / 2) & (np.hypot(x, y) <= H)
