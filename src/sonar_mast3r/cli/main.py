@@ -22,7 +22,6 @@ COMMAND_MODULES: tuple[str, ...] = (
     "dataset",
     "acoustic",
     "checkpoint",
-    "run",
     "evaluate",
     "simulate",
 )
