@@ -3,7 +3,7 @@
 * :func:`cast_scene` ray-casts a tiny analytic scene (floor plane z = 0 plus spheres) exactly.
 * :func:`synthetic_dataset` builds a :class:`Dataset` with a camera pass over that scene:
   textured images, measured (noisy) arm poses in ``frame.pose``, the true poses in
-  ``dataset.metadata["true_poses"]`` and exact ray-length depth in ``frame.depth``.
+  ``dataset.ground_truth.camera_poses`` and exact ray-length depth in ``frame.depth``.
 * :class:`GroundTruthPointmapDouble` is a :class:`PointmapModel` test double returning
   ground-truth pointmaps at a random unknown scale per pair plus noise; its confidences come from
   the image contrast (a hazy frame gets low confidence, like MASt3R), its descriptors are a fixed
@@ -21,7 +21,15 @@ import numpy as np
 import torch
 import torch.nn.functional as F  # noqa: N812
 
-from sonar_mast3r.io import CameraFrame, Dataset, FisheyeCamera, OpticalPass, PinholeCamera
+from sonar_mast3r.io import (
+    CameraFrame,
+    Dataset,
+    FisheyeCamera,
+    GroundTruth,
+    OccupancyGrid,
+    OpticalPass,
+    PinholeCamera,
+)
 from sonar_mast3r.models.base import EncodedImage, PairPrediction, PointmapModel
 
 
@@ -150,7 +158,7 @@ def synthetic_dataset(
         root=Path("."),
         name="synthetic-double",
         optical=OpticalPass(cam, frames),
-        metadata={"true_poses": np.stack(true_poses), "spheres": DEFAULT_SPHERES},
+        ground_truth=GroundTruth(camera_poses=np.stack(true_poses)),
     )
 
 
@@ -293,9 +301,20 @@ class AnalyticDepthDouble:
 
 def register_dataset(model: GroundTruthPointmapDouble, dataset: Dataset, rectifier) -> None:
     """Register every frame's rectified image, TRUE pose and rectified GT depth with the double."""
-    true = dataset.metadata.get("true_poses")
-    if true is None and dataset.ground_truth is not None:
-        true = dataset.ground_truth.camera_poses
+    true = dataset.ground_truth.camera_poses
     for k, f in enumerate(dataset.optical.frames):
         rf = rectifier(f.image, f.depth)
         model.register(rf.image, true[k], rf.depth)
+
+
+def analytic_grid(voxel: float = 0.01, spheres=DEFAULT_SPHERES) -> OccupancyGrid:
+    """Occupancy grid of the analytic scene: voxels whose centre is inside a sphere or under the
+    floor (z < 0), over x in [-0.45, 1.75], y in [-0.45, 0.45], z in [-0.04, 0.2] metres."""
+    origin = np.array([-0.45, -0.45, -0.04])
+    shape = np.ceil((np.array([1.75, 0.45, 0.2]) - origin) / voxel).astype(int)
+    idx = np.stack(np.meshgrid(*[np.arange(n) for n in shape], indexing="ij"), -1)
+    c = origin + (idx + 0.5) * voxel
+    occ = c[..., 2] < 0
+    for s in spheres:
+        occ |= np.linalg.norm(c - np.array(s.center), axis=-1) < s.radius
+    return OccupancyGrid(occ, origin, voxel)

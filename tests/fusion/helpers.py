@@ -44,7 +44,7 @@ def build(
 def keyframe_errors(pipe: Pipeline, ds) -> dict[str, np.ndarray]:
     """Per keyframe: metric depth ratio (median of map depth / true depth), position errors of
     the final poses and of the arm poses against the true poses."""
-    true = ds.metadata["true_poses"]
+    true = ds.ground_truth.camera_poses
     ratio, e_opt, e_arm = [], [], []
     for kf in pipe.map.keyframes:
         Tw = pipe.world_pose(kf.keyframe_id)

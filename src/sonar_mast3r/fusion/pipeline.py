@@ -55,7 +55,10 @@ STAGES = ("rectify", "encode", "acoustic", "predict", "scale", "match", "fuse", 
 
 
 class GridDepth:
-    """``F_D`` from an acoustic occupancy grid (via ``acoustic.render.render_depth``)."""
+    """``F_D`` from an acoustic occupancy grid (via ``acoustic.render.DepthRenderer``).
+
+    The renderer (rays + skip table) is built once per camera model and reused for every pose.
+    """
 
     def __init__(
         self,
@@ -69,18 +72,15 @@ class GridDepth:
         self.subvoxel = subvoxel
         self.max_range = max_range
         self.device = device
+        self._renderer: Any = None
 
     def __call__(self, camera: PinholeCamera, T_WC: np.ndarray) -> torch.Tensor:
-        from sonar_mast3r.acoustic.render import render_depth
+        from sonar_mast3r.acoustic.render import DepthRenderer
 
-        return render_depth(
-            self.grid,
-            camera,
-            T_WC,
-            subvoxel=self.subvoxel,
-            z_depth=False,
-            max_range=self.max_range,
-            device=self.device,
+        if self._renderer is None or self._renderer.camera != camera:
+            self._renderer = DepthRenderer(self.grid, camera, device=self.device)
+        return self._renderer.render(
+            T_WC, subvoxel=self.subvoxel, z_depth=False, max_range=self.max_range
         )
 
 

@@ -1,0 +1,185 @@
+"""``sonar-mast3r run``: the Sonar-MASt3R fusion pipeline on a dataset."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import typer
+
+_DATASET_HELP = (
+    "Dataset with an optical pass (native folder, OASIS folder or ROS recording); its acoustic "
+    "pass is carved unless --acoustic is given."
+)
+
+
+def register(app: typer.Typer) -> None:
+    """Add the ``run`` command to ``app``."""
+    app.command("run")(run)
+
+
+def build_backend(name: str, checkpoint: Path | None, device: str) -> Any:
+    """The pointmap backend named on the command line (``mast3r`` or ``stereo``)."""
+    from sonar_mast3r.errors import ConfigError
+
+    if name == "mast3r":
+        if checkpoint is None:
+            raise ConfigError(
+                "--backend mast3r needs --checkpoint PATH (MASt3R weights are not shipped; "
+                "see `sonar-mast3r checkpoint --help`), or use --backend stereo"
+            )
+        from sonar_mast3r.models.mast3r import Mast3rBackend
+
+        return Mast3rBackend.from_checkpoint(checkpoint, device=device)
+    if name == "stereo":
+        from sonar_mast3r.models.stereo import StereoConfig
+
+        return StereoConfig().setup(device=device)
+    raise ConfigError(f"--backend must be 'mast3r' or 'stereo', got {name!r}")
+
+
+def acoustic_grid(dataset: Any, acoustic: Path | None, device: str, progress: bool) -> Any:
+    """The occupancy grid V: read from ``acoustic`` or carved from the dataset's sonar pass."""
+    from sonar_mast3r.errors import DatasetError
+    from sonar_mast3r.io.grid import OccupancyGrid
+
+    if acoustic is not None:
+        return OccupancyGrid.load(acoustic)
+    if dataset.acoustic is None or not dataset.acoustic.frames:
+        raise DatasetError(
+            dataset.root,
+            "no acoustic pass to carve; pass --acoustic DIR from `sonar-mast3r acoustic`",
+        )
+    from sonar_mast3r.acoustic.carve import CarveConfig, carve
+
+    return carve(dataset.acoustic, CarveConfig(device=device), progress=progress).grid
+
+
+def execute(
+    dataset: Path,
+    *,
+    out: Path,
+    backend: str = "stereo",
+    checkpoint: Path | None = None,
+    acoustic: Path | None = None,
+    config: str | None = None,
+    realtime: bool = False,
+    speed: float = 1.0,
+    viz: str | None = None,
+    device: str = "auto",
+    max_frames: int | None = None,
+    progress: bool = True,
+) -> dict[str, Any]:
+    """What ``run`` does, callable from Python; returns ``run.json``'s content."""
+    import json
+    import time
+
+    from sonar_mast3r.errors import DatasetError
+    from sonar_mast3r.fusion.config import load_fusion_config
+    from sonar_mast3r.fusion.outputs import write_outputs
+    from sonar_mast3r.fusion.pipeline import GridDepth, run_offline, run_realtime
+    from sonar_mast3r.io.loader import load_dataset
+    from sonar_mast3r.runtime import resolve_device
+
+    dev = str(resolve_device(device))
+    cfg = load_fusion_config(config)
+    ds = load_dataset(dataset)
+    if ds.optical is None or not ds.optical.frames:
+        raise DatasetError(dataset, "no camera frames (optical pass) to fuse")
+    grid = acoustic_grid(ds, acoustic, dev, progress)
+    model = build_backend(backend, checkpoint, dev)
+    observer = None
+    if viz:
+        from sonar_mast3r.viz.rerun import RerunObserver
+
+        observer = RerunObserver.from_spec(viz, grid=grid)
+    depth = GridDepth(grid, subvoxel=cfg.scale.subvoxel, max_range=cfg.scale.max_range, device=dev)
+    pipe = cfg.setup(model, depth, ds.optical.camera, device=dev)
+    pipe.observer = observer
+    frames = ds.optical.frames[:max_frames] if max_frames else ds.optical.frames
+    t0 = time.perf_counter()
+    if realtime:
+        run_realtime(pipe, frames, speed=speed)
+    else:
+        run_offline(pipe, frames, progress=progress)
+    wall = time.perf_counter() - t0
+    extra = {
+        "dataset": str(dataset),
+        "acoustic": str(acoustic) if acoustic else "carved",
+        "realtime": realtime,
+        "speed": speed,
+    }
+    paths = write_outputs(out, pipe, extra=extra, wall_s=wall)
+    if observer is not None:
+        observer.close()
+    return json.loads(paths["run.json"].read_text())
+
+
+def run(
+    dataset: Path = typer.Argument(..., help=_DATASET_HELP),
+    out: Path = typer.Option(..., "--out", help="Run folder to write (created if needed)."),
+    backend: str = typer.Option(
+        "stereo", "--backend", help="mast3r (needs --checkpoint) or stereo."
+    ),
+    checkpoint: Path | None = typer.Option(
+        None, "--checkpoint", help="MASt3R weights (.pth or .safetensors) for --backend mast3r."
+    ),
+    acoustic: Path | None = typer.Option(
+        None,
+        "--acoustic",
+        help="Folder with occupancy.npz from `sonar-mast3r acoustic` "
+        "(default: carve the dataset's sonar pass first).",
+    ),
+    config: str | None = typer.Option(
+        None,
+        "--config",
+        help="Fusion YAML (or a packaged preset name: fusion, "
+        "fusion_realtime_cpu); default: the packaged fusion.yaml.",
+    ),
+    realtime: bool = typer.Option(
+        False,
+        "--realtime",
+        help="Replay at sensor rate and drop frames the pipeline cannot "
+        "keep up with (default: offline, every frame).",
+    ),
+    speed: float = typer.Option(1.0, "--speed", min=0.01, help="Replay speed for --realtime."),
+    viz: str | None = typer.Option(
+        None, "--viz", help="'rerun' (live viewer) or 'rrd:FILE' (record a .rrd headless)."
+    ),
+    device: str = typer.Option("auto", "--device", help="cpu, cuda, cuda:N or auto."),
+    max_frames: int | None = typer.Option(None, "--max-frames", min=1, help="First N frames only."),
+) -> None:
+    """Fuse the camera frames of DATASET with the acoustic map into a metric reconstruction.
+
+    Reads DATASET (camera frames + arm poses; the sonar pass unless --acoustic) and, for
+    --backend mast3r, the --checkpoint weights. Writes into OUT: reconstruction.ply (metric
+    coloured points), keyframes.npz (poses, scales, pointmaps, confidences, colours),
+    trajectory.tum (keyframe poses), frames.jsonl (one line per frame: mode, alpha_match,
+    alpha_unique, s_m, s_p, RANSAC inlier ratio, ms per stage) and run.json (config, versions,
+    totals, frames/s). All files are written atomically.
+    """
+    from rich.console import Console
+
+    run_json = execute(
+        dataset,
+        out=out,
+        backend=backend,
+        checkpoint=checkpoint,
+        acoustic=acoustic,
+        config=config,
+        realtime=realtime,
+        speed=speed,
+        viz=viz,
+        device=device,
+        max_frames=max_frames,
+    )
+    t = run_json["totals"]
+    fps = run_json["frames_per_second"]
+    Console().print(
+        f"{t['frames']} frames ({t['modes']}), {t['keyframes']} keyframes in "
+        f"{len(t['components'])} component(s), {t['points']} points, "
+        f"{fps:.2f} frames/s -> {out}"
+        if fps
+        else f"{t['frames']} frames -> {out}",
+        highlight=False,
+    )

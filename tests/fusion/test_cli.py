@@ -1,0 +1,129 @@
+"""`sonar-mast3r run` end to end; the offline CLI and the streaming API give the same map."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+import yaml
+from typer.testing import CliRunner
+
+import sonar_mast3r.cli.run as run_cli
+from sonar_mast3r.cli.main import build_app
+from sonar_mast3r.fusion.config import load_fusion_config
+from sonar_mast3r.fusion.outputs import OUTPUT_FILES, read_ply_points
+from sonar_mast3r.fusion.pipeline import GridDepth
+from sonar_mast3r.io import load_dataset
+from sonar_mast3r.io.native import write_native
+from tests.doubles import (
+    GroundTruthPointmapDouble,
+    analytic_grid,
+    register_dataset,
+    synthetic_dataset,
+)
+from tests.fusion.helpers import SMALL
+
+
+@pytest.fixture(scope="module")
+def on_disk(tmp_path_factory):
+    root = tmp_path_factory.mktemp("fusion_cli")
+    ds_path = write_native(synthetic_dataset(16, path_length=0.8), root / "ds")
+    grid_dir = root / "acoustic"
+    grid_dir.mkdir()
+    analytic_grid().save(grid_dir / "occupancy.npz")
+    cfg_path = root / "fusion_small.yaml"
+    cfg_path.write_text(
+        yaml.safe_dump(
+            {"inherit": str(run_cli.__file__).replace("cli/run.py", "configs/fusion.yaml"), **SMALL}
+        )
+    )
+    return ds_path, grid_dir, cfg_path
+
+
+def _double_for(ds, cfg):
+    rect = cfg.rectify.setup(ds.optical.camera)
+    model = GroundTruthPointmapDouble(rect.camera, seed=0)
+    register_dataset(model, ds, rect)
+    return model
+
+
+def test_cli_run_matches_streaming_api(on_disk, tmp_path, monkeypatch) -> None:
+    ds_path, grid_dir, cfg_path = on_disk
+    ds = load_dataset(ds_path)
+    cfg = load_fusion_config(cfg_path)
+    monkeypatch.setattr(run_cli, "build_backend", lambda *a, **k: _double_for(ds, cfg))
+    out = tmp_path / "run"
+    rrd = tmp_path / "view.rrd"
+    result = CliRunner().invoke(
+        build_app(),
+        [
+            "run",
+            str(ds_path),
+            "--acoustic",
+            str(grid_dir),
+            "--out",
+            str(out),
+            "--backend",
+            "stereo",
+            "--config",
+            str(cfg_path),
+            "--device",
+            "cpu",
+            "--viz",
+            f"rrd:{rrd}",
+        ],
+    )
+    assert result.exit_code == 0, result.output
+    for name in OUTPUT_FILES:
+        assert (out / name).is_file()
+    assert rrd.is_file() and rrd.stat().st_size > 1000
+    run = json.loads((out / "run.json").read_text())
+    assert run["totals"]["frames"] == 16 and run["frames_per_second"] > 0
+    assert run["config"]["thresholds"]["tau_k"] == cfg.thresholds.tau_k
+    lines = [json.loads(x) for x in (out / "frames.jsonl").read_text().splitlines()]
+    assert [x["index"] for x in lines] == list(range(16))
+    assert {"alpha_match", "alpha_unique", "s_m", "s_p", "inlier_ratio", "ms", "mode"} <= set(
+        lines[1]
+    )
+    kf = np.load(out / "keyframes.npz")
+    assert kf["X"].shape[1:] == (72, 96, 3) and len(kf["T_world"]) == len(kf["frame_index"])
+    tum = [ln for ln in (out / "trajectory.tum").read_text().splitlines() if not ln.startswith("#")]
+    assert len(tum) == len(kf["frame_index"])
+
+    # the streaming API, driven frame by frame
+    pipe = cfg.setup(
+        _double_for(ds, cfg), GridDepth(load_grid(grid_dir)), ds.optical.camera, device="cpu"
+    )
+    for f in ds.optical.frames:
+        pipe.step(f)
+    pts, cols, _ = pipe.point_cloud()
+    pts_cli, cols_cli = read_ply_points(out / "reconstruction.ply")
+    assert len(pts) > 500
+    np.testing.assert_array_equal(pts, pts_cli)
+    np.testing.assert_array_equal(cols, cols_cli)
+
+
+def load_grid(d):
+    from sonar_mast3r.io.grid import OccupancyGrid
+
+    return OccupancyGrid.load(d)
+
+
+def test_cli_errors_are_typed(on_disk, tmp_path) -> None:
+    ds_path, grid_dir, _ = on_disk
+    r = CliRunner().invoke(
+        build_app(),
+        [
+            "run",
+            str(ds_path),
+            "--acoustic",
+            str(grid_dir),
+            "--out",
+            str(tmp_path / "o"),
+            "--backend",
+            "mast3r",
+        ],
+    )
+    assert r.exit_code != 0
+    assert "checkpoint" in str(r.exception) + r.output
