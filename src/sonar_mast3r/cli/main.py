@@ -22,6 +22,7 @@ COMMAND_MODULES: tuple[str, ...] = (
     "dataset",
     "acoustic",
     "checkpoint",
+    "run",
     "evaluate",
     "simulate",
 )
