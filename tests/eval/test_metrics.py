@@ -85,3 +85,14 @@ def test_surface_iou_of_voxelised_samples(toy_mesh):
     assert surface_iou(like, gt).iou == 1.0
     emptied = OccupancyGrid(np.zeros_like(like.occupied), like.origin, like.voxel_size)
     assert surface_iou(emptied, gt).recall == 0.0
+
+
+def test_iou_inside_a_region_of_interest():
+    occ = np.zeros((10, 10, 10), bool)
+    occ[2:5, 2:5, 2:5] = True
+    a = OccupancyGrid(occ, np.zeros(3), 0.1)
+    extra = occ.copy()
+    extra[7:9, 7:9, 7:9] = True  # false positives outside the ROI are not counted
+    b = OccupancyGrid(extra, np.zeros(3), 0.1)
+    assert grid_iou(b, a).iou < 1.0
+    assert grid_iou(b, a, (0, 0, 0), (0.6, 0.6, 0.6)).iou == 1.0

@@ -321,9 +321,11 @@ def evaluate_points(
         else:
             res.trajectory, _ = trajectory_errors(traj_T_est, traj_T_ref, alignment="none")
     if grid is not None:
-        res.occupancy_surface = surface_iou(grid, prepared.samples)
+        # both counted inside the workspace ROI (the GT samples only cover the ROI)
+        lo, hi = cfg.roi_lo, cfg.roi_hi
+        res.occupancy_surface = surface_iou(grid, prepared.samples, lo, hi)
         if prepared.gt.occupancy is not None:
-            res.occupancy_gt = grid_iou(grid, prepared.gt.occupancy)
+            res.occupancy_gt = grid_iou(grid, prepared.gt.occupancy, lo, hi)
     return res
 
 

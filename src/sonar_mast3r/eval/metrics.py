@@ -218,10 +218,23 @@ class OccupancyMetrics:
         return asdict(self)
 
 
-def occupancy_iou(pred: np.ndarray, ref: np.ndarray, voxel_size: float) -> OccupancyMetrics:
-    """IoU of two boolean grids of the same shape (X, Y, Z)."""
+def roi_mask(like: OccupancyGrid, lo, hi) -> np.ndarray | None:
+    """bool (X, Y, Z): voxels of ``like`` whose centres lie in the box ``[lo, hi]`` (or None)."""
+    if lo is None or hi is None:
+        return None
+    axes = [like.origin[a] + (np.arange(like.shape[a]) + 0.5) * like.voxel_size for a in range(3)]
+    inside = [(x >= lo[a]) & (x <= hi[a]) for a, x in enumerate(axes)]
+    return inside[0][:, None, None] & inside[1][None, :, None] & inside[2][None, None, :]
+
+
+def occupancy_iou(
+    pred: np.ndarray, ref: np.ndarray, voxel_size: float, mask: np.ndarray | None = None
+) -> OccupancyMetrics:
+    """IoU of two boolean grids of the same shape (X, Y, Z), counted inside ``mask``."""
     if pred.shape != ref.shape:
         raise ValueError(f"grid shapes differ: {pred.shape} vs {ref.shape}")
+    if mask is not None:
+        pred, ref = pred & mask, ref & mask
     inter = int(np.count_nonzero(pred & ref))
     union = int(np.count_nonzero(pred | ref))
     n_p, n_r = int(np.count_nonzero(pred)), int(np.count_nonzero(ref))
@@ -236,14 +249,19 @@ def occupancy_iou(pred: np.ndarray, ref: np.ndarray, voxel_size: float) -> Occup
     )
 
 
-def grid_iou(pred: OccupancyGrid, ref: OccupancyGrid) -> OccupancyMetrics:
-    """IoU of ``pred`` against the reference grid ``ref`` resampled onto ``pred``'s lattice."""
-    return occupancy_iou(pred.occupied, resample_grid(ref, pred), pred.voxel_size)
+def grid_iou(pred: OccupancyGrid, ref: OccupancyGrid, lo=None, hi=None) -> OccupancyMetrics:
+    """IoU of ``pred`` against the reference grid ``ref`` resampled onto ``pred``'s lattice,
+    counted over the voxels whose centres lie in ``[lo, hi]`` (default: everywhere)."""
+    return occupancy_iou(
+        pred.occupied, resample_grid(ref, pred), pred.voxel_size, roi_mask(pred, lo, hi)
+    )
 
 
-def surface_iou(pred: OccupancyGrid, gt_samples: np.ndarray) -> OccupancyMetrics:
+def surface_iou(pred: OccupancyGrid, gt_samples: np.ndarray, lo=None, hi=None) -> OccupancyMetrics:
     """IoU of ``pred`` against the *surface* occupancy of the GT: voxels of ``pred``'s lattice
     that contain GT surface samples (spec §7.2 "surface" variant). The samples must be dense
     relative to the voxel size (>= 10 per voxel face), as :func:`sample_surface` makes them.
     """
-    return occupancy_iou(pred.occupied, points_to_grid(gt_samples, pred), pred.voxel_size)
+    return occupancy_iou(
+        pred.occupied, points_to_grid(gt_samples, pred), pred.voxel_size, roi_mask(pred, lo, hi)
+    )

@@ -73,6 +73,7 @@ def plot_reconstruction(
         pts = pts[idx]
         colors = None if colors is None else np.asarray(colors)[idx]
     c = (np.asarray(colors, float) / 255.0) if colors is not None and len(pts) else None
+    size = float(np.clip(3e4 / max(len(pts), 1), 0.3, 6.0))  # sparse clouds (grids) stay visible
     for ax, (a, b), name in zip(
         axes, [(0, 1), (0, 2)], ["top view (x-y)", "side view (x-z)"], strict=True
     ):
@@ -81,7 +82,7 @@ def plot_reconstruction(
             ax.scatter(
                 pts[order, a],
                 pts[order, b],
-                s=0.3,
+                s=size,
                 c=c[order] if c is not None else pts[order, 2],
                 cmap=None if c is not None else "viridis",
                 linewidths=0,
@@ -165,7 +166,14 @@ def plot_turbidity(
             (line,) = ax.plot(ntu, v, "o-", label=method)
             miss = ~np.isfinite(v)
             if miss.any():
-                ax.plot(ntu[miss], np.zeros(miss.sum()), "x", color=line.get_color(), ms=9)
+                ax.plot(
+                    ntu[miss],
+                    np.zeros(miss.sum()),
+                    "x",
+                    color=line.get_color(),
+                    ms=9,
+                    clip_on=False,
+                )
     axes[0].set_ylabel("mean |object-size error| [%]")
     axes[1].set_ylabel("Chamfer-L1 [mm]")
     for ax in axes:

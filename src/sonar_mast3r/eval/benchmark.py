@@ -1,0 +1,241 @@
+"""``sonar-mast3r benchmark turbidity``: presets A..H, three methods, one table, one plot.
+
+One geometry and trajectory pair is simulated and its camera pass re-shaded at every preset
+(:func:`sonar_mast3r.sim.simulate_turbidity_sweep`); the acoustic grid is carved once (the sonar
+does not see turbidity, spec-simulator §4.9). Per preset: Sonar-MASt3R
+(:func:`sonar_mast3r.eval.demo.run_fusion`), the acoustic-only and the optical-only baselines,
+each scored by :func:`sonar_mast3r.eval.evaluate.evaluate_run` against the shared ground truth.
+"""
+
+from __future__ import annotations
+
+import time
+import traceback
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Literal
+
+import numpy as np
+from pydantic import BaseModel, Field
+
+from sonar_mast3r.eval.evaluate import EvalResult
+
+METHODS = ("sonar-mast3r", "acoustic-only", "optical-only")
+
+
+class BenchmarkConfig(BaseModel):
+    """What the turbidity benchmark simulates and runs."""
+
+    backend: Literal["stereo", "mast3r"] = "stereo"
+    checkpoint: Path | None = None
+    seed: int = 0
+    presets: tuple[str, ...] = tuple("ABCDEFGH")
+    quick: bool = Field(False, description="demo-sized scene (3 objects, 5 Hz camera)")
+    device: str = "auto"
+    camera_rate_hz: float = Field(2.0, gt=0, description="camera rate of the full benchmark")
+    sonar_frames: int = Field(200, gt=0)
+    methods: tuple[str, ...] = METHODS
+    optical_only_stride: int = Field(1, ge=1)
+
+
+@dataclass
+class Row:
+    """One line of the turbidity table."""
+
+    preset: str
+    ntu: float
+    method: str
+    produced: bool
+    n_detected: int
+    n_objects: int
+    mean_size_error_pct: float | None
+    scale_bias_pct: float | None
+    chamfer_mm: float | None
+    completeness_objects_mm: float | None
+    fscore_2cm_objects: float | None
+    seconds: float
+    note: str = ""
+
+
+def _f(x: float | None) -> float | None:
+    return None if x is None or not np.isfinite(x) else float(x)
+
+
+def row_of(preset: str, ntu: float, res: EvalResult, seconds: float, note: str = "") -> Row:
+    """Summarise an evaluation as a table row."""
+    sizes = res.sizes
+    obj = res.objects_surface
+    return Row(
+        preset,
+        float(ntu),
+        res.method,
+        bool(res.produced),
+        len(sizes.detected) if sizes else 0,
+        len(sizes.rows) if sizes else 0,
+        _f(res.mean_size_error_pct) if res.produced else None,
+        _f(res.scale_bias_pct) if res.produced else None,
+        _f(1000 * res.scene.chamfer_l1) if res.scene else None,
+        _f(1000 * obj.completeness.mean) if obj else None,
+        _f(obj.fscore.get("2cm")) if obj else None,
+        round(seconds, 1),
+        note,
+    )
+
+
+def table_markdown(rows: list[Row]) -> str:
+    """The benchmark table (one row per preset and method)."""
+
+    def fmt(x, spec):
+        return "–" if x is None else format(x, spec)
+
+    lines = [
+        "| preset | NTU | method | reconstruction | objects detected | mean size error [%] | "
+        "scale bias [%] | Chamfer-L1 [mm] | completeness (objects) [mm] | F@2cm (objects) |",
+        "|---|---:|---|---|---:|---:|---:|---:|---:|---:|",
+    ]
+    for r in rows:
+        lines.append(
+            f"| {r.preset} | {r.ntu:g} | {r.method} | {'yes' if r.produced else 'no'} | "
+            f"{r.n_detected}/{r.n_objects} | {fmt(r.mean_size_error_pct, '.1f')} | "
+            f"{fmt(r.scale_bias_pct, '+.1f')} | {fmt(r.chamfer_mm, '.1f')} | "
+            f"{fmt(r.completeness_objects_mm, '.1f')} | {fmt(r.fscore_2cm_objects, '.3f')} |"
+        )
+    return "\n".join(lines)
+
+
+def run_turbidity_benchmark(cfg: BenchmarkConfig, out: str | Path) -> list[Row]:
+    """Run the benchmark into ``out``; returns the table rows (also written to disk)."""
+    from rich.console import Console
+
+    from sonar_mast3r.acoustic.carve import CarveConfig, carve
+    from sonar_mast3r.eval.baselines import acoustic_only
+    from sonar_mast3r.eval.demo import DemoConfig, make_backend, run_fusion, sim_config
+    from sonar_mast3r.eval.evaluate import (
+        EvalConfig,
+        PreparedGroundTruth,
+        evaluate_points,
+        evaluate_run,
+    )
+    from sonar_mast3r.eval.optical_only import OpticalOnlyConfig, optical_only
+    from sonar_mast3r.eval.report import plot_turbidity, write_report
+    from sonar_mast3r.eval.rundir import load_run
+    from sonar_mast3r.io.atomic import write_json, write_text
+    from sonar_mast3r.runtime import resolve_device
+    from sonar_mast3r.sim import PRESET_NTU, simulate_turbidity_sweep
+
+    console = Console()
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    device = resolve_device(cfg.device)
+    if cfg.quick:
+        base = sim_config(DemoConfig(seed=cfg.seed))
+    else:
+        from sonar_mast3r.sim import load_config
+
+        base = load_config(
+            "tiny",
+            **{
+                "seed": cfg.seed,
+                "camera_frames": None,
+                "sonar_frames": cfg.sonar_frames,
+                "timing.rate_hz": cfg.camera_rate_hz,
+            },
+        )
+    console.rule(f"[bold]simulating presets {''.join(cfg.presets)}")
+    t0 = time.perf_counter()
+    datasets = simulate_turbidity_sweep(
+        base, list(cfg.presets), out / "datasets", overwrite=True, progress=True
+    )
+    console.print(f"simulated in {time.perf_counter() - t0:.0f} s")
+    first = datasets[cfg.presets[0]]
+    console.rule("[bold]acoustic grid (once: the sonar does not see turbidity)")
+    carved = carve(
+        first.acoustic, CarveConfig.preset("acoustic", device=str(device)), progress=True
+    )
+    grid = carved.grid
+    grid.save(out / "occupancy.npz")
+    prepared = PreparedGroundTruth.from_dataset(first, EvalConfig())
+    rows: list[Row] = []
+    for p in cfg.presets:
+        ds = datasets[p]
+        ntu = float(ds.metadata.get("ntu", PRESET_NTU[p]))
+        for method in cfg.methods:
+            console.rule(f"[bold]{p} ({ntu:g} NTU): {method}")
+            run_dir = out / "runs" / p / method
+            t = time.perf_counter()
+            note = ""
+            try:
+                if method == "sonar-mast3r":
+                    run_fusion(
+                        ds,
+                        grid,
+                        run_dir,
+                        backend=cfg.backend,
+                        checkpoint=cfg.checkpoint,
+                        device=device,
+                    )
+                    res = evaluate_run(load_run(run_dir), ds, prepared=prepared)
+                elif method == "acoustic-only":
+                    acoustic_only(grid, ds.optical, run_dir)
+                    res = evaluate_run(load_run(run_dir), ds, prepared=prepared)
+                else:
+                    model = make_backend(cfg.backend, cfg.checkpoint, device)
+                    info = optical_only(
+                        ds.optical.frames,
+                        ds.optical.camera,
+                        model,
+                        run_dir,
+                        OpticalOnlyConfig(frame_stride=cfg.optical_only_stride),
+                        progress=True,
+                        device=device,
+                    )
+                    if info["produced"]:
+                        res = evaluate_run(load_run(run_dir), ds, prepared=prepared)
+                    else:
+                        res = evaluate_points(None, prepared, method="optical-only")
+                        note = f"tracking never produced a map ({info['modes']})"
+            except Exception as exc:  # one failing method must not stop the sweep; say so
+                console.print(f"[red]{method} failed at {p}: {exc}")
+                (run_dir).mkdir(parents=True, exist_ok=True)
+                write_text(run_dir / "error.txt", traceback.format_exc())
+                res = evaluate_points(None, prepared, method=method)
+                note = f"error: {type(exc).__name__}: {exc}"[:200]
+            res.dataset = {"name": ds.name, "ntu": ntu, "preset": p}
+            res.write(run_dir / "metrics.json")
+            if res.produced:
+                write_report(res, ds.ground_truth.objects, run_dir)
+            row = row_of(p, ntu, res, time.perf_counter() - t, note)
+            rows.append(row)
+            console.print(
+                f"{method}: produced={row.produced} size error="
+                f"{row.mean_size_error_pct} % bias={row.scale_bias_pct} % "
+                f"chamfer={row.chamfer_mm} mm ({row.seconds:.0f} s)"
+            )
+            write_json(
+                out / "turbidity.json",
+                {"config": cfg.model_dump(mode="json"), "rows": [asdict(r) for r in rows]},
+            )
+    series: dict[str, list] = {}
+    for r in rows:
+        chamfer = None if r.chamfer_mm is None else r.chamfer_mm / 1000
+        series.setdefault(r.method, []).append((r.ntu, r.mean_size_error_pct, chamfer))
+    plot_turbidity(series, out / "turbidity.png")
+    scene = (
+        "demo (3 objects, 5 Hz camera)"
+        if cfg.quick
+        else f"10 objects, {cfg.camera_rate_hz:g} Hz camera"
+    )
+    md = [
+        "# Turbidity benchmark",
+        "",
+        f"Backend: {cfg.backend}; seed {cfg.seed}; scene: {scene}.",
+        "",
+        table_markdown(rows),
+        "",
+        "![error against turbidity](turbidity.png)",
+        "",
+    ]
+    write_text(out / "turbidity.md", "\n".join(md))
+    console.print(table_markdown(rows))
+    console.print(f"wrote {out / 'turbidity.md'}, {out / 'turbidity.png'}")
+    return rows

@@ -1,0 +1,225 @@
+"""``sonar-mast3r demo``: the whole job on an embedded default, in a few minutes on a CPU.
+
+1. simulate a small tank scene (three objects, the paper's sweep and object-centric passes at
+   a reduced camera rate) with exact ground truth (:mod:`sonar_mast3r.sim`);
+2. carve the acoustic occupancy grid from the sweep (:mod:`sonar_mast3r.acoustic.carve`,
+   5 cm voxels as in the paper);
+3. run the Sonar-MASt3R fusion on the camera pass (:mod:`sonar_mast3r.fusion`): the classical
+   stereo backend, or MASt3R when a checkpoint is given / ``$SONAR_MAST3R_CHECKPOINT`` is set;
+4. evaluate against the ground truth (:mod:`sonar_mast3r.eval.evaluate`), print the object
+   table and write ``metrics.json``, ``report.md`` and figures.
+
+Everything lands in the output folder (default ``./demo-output``).
+"""
+
+from __future__ import annotations
+
+import os
+import time
+from pathlib import Path
+from typing import Literal
+
+from pydantic import BaseModel, Field
+
+#: Objects of the demo scene: three sizes and shapes (0.12-0.40 m).
+DEMO_OBJECTS = ("brick", "mug", "cinder_block")
+
+
+class DemoConfig(BaseModel):
+    """What the demo simulates and runs."""
+
+    backend: Literal["auto", "stereo", "mast3r"] = "auto"
+    checkpoint: Path | None = None
+    ntu: float = Field(2.61, ge=0, description="turbidity of the simulated water (preset C)")
+    seed: int = 0
+    device: str = "auto"
+    objects: tuple[str, ...] = DEMO_OBJECTS
+    camera_rate_hz: float = Field(5.0, gt=0, description="camera frames per second simulated")
+    sonar_frames: int = Field(150, gt=0)
+    sim_preset: str = "tiny"
+    fusion_preset: str = "fusion_realtime_cpu"
+    rrd: bool = Field(True, description="record the run for the rerun viewer (recording.rrd)")
+
+
+def sim_config(cfg: DemoConfig, ntu: float | None = None, preset: str | None = None):
+    """The simulator configuration of the demo scene."""
+    from sonar_mast3r.sim import load_config
+
+    objs = list(cfg.objects)
+    return load_config(
+        preset or cfg.sim_preset,
+        **{
+            "seed": cfg.seed,
+            "camera_frames": None,
+            "sonar_frames": cfg.sonar_frames,
+            "water.ntu": float(cfg.ntu if ntu is None else ntu),
+            "scene.objects": objs,
+            "trajectory.object_centric.objects": objs,
+            "timing.rate_hz": cfg.camera_rate_hz,
+        },
+    )
+
+
+def resolve_backend(backend: str, checkpoint: Path | None) -> tuple[str, Path | None]:
+    """``auto`` -> ``mast3r`` when a checkpoint is configured, else ``stereo``."""
+    ckpt = checkpoint
+    if ckpt is None and os.environ.get("SONAR_MAST3R_CHECKPOINT"):
+        ckpt = Path(os.environ["SONAR_MAST3R_CHECKPOINT"])
+    if backend == "auto":
+        backend = "mast3r" if ckpt is not None else "stereo"
+    if backend == "mast3r" and ckpt is None:
+        from sonar_mast3r.errors import ConfigError
+
+        raise ConfigError("--backend mast3r needs --checkpoint PATH (or $SONAR_MAST3R_CHECKPOINT)")
+    return backend, ckpt
+
+
+def make_backend(backend: str, checkpoint: Path | None, device):
+    """The pointmap backend: classical stereo, or MASt3R from user-supplied weights."""
+    if backend == "stereo":
+        from sonar_mast3r.models.stereo import StereoConfig, default_config_path, load_stereo_config
+
+        p = default_config_path()
+        scfg = load_stereo_config(p) if p.is_file() else StereoConfig()
+        return scfg.setup(device)
+    from sonar_mast3r.models.mast3r import load_model
+
+    return load_model(checkpoint, device=device)
+
+
+def run_fusion(
+    dataset,
+    grid,
+    out_dir: Path,
+    *,
+    backend: str,
+    checkpoint: Path | None,
+    device,
+    fusion_preset: str = "fusion_realtime_cpu",
+    rrd: Path | None = None,
+    progress: bool = True,
+) -> dict:
+    """Sonar-MASt3R on ``dataset``'s camera pass with the acoustic ``grid``; writes the run
+    directory (fusion outputs) and returns its ``run.json`` paths."""
+    from sonar_mast3r.fusion.config import load_fusion_config
+    from sonar_mast3r.fusion.outputs import write_outputs
+    from sonar_mast3r.fusion.pipeline import GridDepth, run_offline
+
+    fcfg = load_fusion_config(fusion_preset)
+    model = make_backend(backend, checkpoint, device)
+    observer = None
+    if rrd is not None:
+        observer = _rrd_observer(rrd)
+    pipe = fcfg.setup(
+        model, GridDepth(grid, device=device), dataset.optical.camera, device=str(device)
+    )
+    if observer is not None:
+        pipe.observer = observer
+    t0 = time.perf_counter()
+    run_offline(pipe, dataset.optical.frames, progress=progress)
+    wall = time.perf_counter() - t0
+    extra = {"method": "sonar-mast3r", "metric": True, "dataset": str(dataset.root)}
+    if observer is not None and hasattr(observer, "close"):
+        observer.close()
+    return write_outputs(out_dir, pipe, extra=extra, wall_s=wall)
+
+
+def _rrd_observer(path: Path):
+    """The fusion owner's rerun observer recording to ``path`` (None when unavailable)."""
+    try:
+        from sonar_mast3r.viz import rerun_observer  # type: ignore[attr-defined]
+    except ImportError:
+        return None
+    return rerun_observer(f"rrd:{path}")
+
+
+def run_demo(cfg: DemoConfig, out: str | Path) -> dict:
+    """Run the demo into ``out``; returns a summary (paths, timings, headline figures)."""
+    import numpy as np
+    from rich.console import Console
+
+    from sonar_mast3r.acoustic.carve import CarveConfig, carve
+    from sonar_mast3r.cli.evaluate import print_size_table
+    from sonar_mast3r.eval.evaluate import EvalConfig, PreparedGroundTruth, evaluate_run
+    from sonar_mast3r.eval.report import write_report
+    from sonar_mast3r.eval.rundir import load_run
+    from sonar_mast3r.io.atomic import write_json
+    from sonar_mast3r.runtime import resolve_device
+    from sonar_mast3r.sim import simulate
+
+    console = Console()
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    device = resolve_device(cfg.device)
+    backend, ckpt = resolve_backend(cfg.backend, cfg.checkpoint)
+    times: dict[str, float] = {}
+    t_all = time.perf_counter()
+
+    console.rule("[bold]1/4 simulating the tank")
+    t = time.perf_counter()
+    ds = simulate(sim_config(cfg), out / "dataset", overwrite=True, progress=True)
+    times["simulate"] = time.perf_counter() - t
+    console.print(
+        f"{len(ds.acoustic.frames)} sonar pings, {len(ds.optical.frames)} camera frames, "
+        f"{cfg.ntu} NTU, objects: {', '.join(cfg.objects)}"
+    )
+
+    console.rule("[bold]2/4 acoustic reconstruction (OASIS carving, 5 cm voxels)")
+    t = time.perf_counter()
+    res = carve(ds.acoustic, CarveConfig.preset("acoustic", device=str(device)), progress=True)
+    grid = res.grid
+    (out / "acoustic").mkdir(exist_ok=True)
+    grid.save(out / "acoustic" / "occupancy.npz")
+    write_json(out / "acoustic" / "acoustic_stats.json", res.stats())
+    times["acoustic"] = time.perf_counter() - t
+    console.print(f"{int(grid.occupied.sum())} occupied voxels from {res.frames_used} frames")
+
+    console.rule(f"[bold]3/4 fusion ({backend} backend)")
+    t = time.perf_counter()
+    rrd = out / "run" / "recording.rrd" if cfg.rrd else None
+    run_fusion(
+        ds,
+        grid,
+        out / "run",
+        backend=backend,
+        checkpoint=ckpt,
+        device=device,
+        fusion_preset=cfg.fusion_preset,
+        rrd=rrd,
+    )
+    times["fusion"] = time.perf_counter() - t
+
+    console.rule("[bold]4/4 evaluation against ground truth")
+    t = time.perf_counter()
+    prepared = PreparedGroundTruth.from_dataset(ds, EvalConfig())
+    ev = evaluate_run(load_run(out / "run"), ds, prepared=prepared)
+    ev.write(out / "metrics.json")
+    write_report(ev, ds.ground_truth.objects, out, title="Sonar-MASt3R demo")
+    times["evaluate"] = time.perf_counter() - t
+    times["total"] = time.perf_counter() - t_all
+    print_size_table(ev, console)
+    n_pts = 0 if ev.points_eval is None else len(ev.points_eval)
+    summary = {
+        "out": str(out),
+        "backend": backend,
+        "ntu": cfg.ntu,
+        "seconds": {k: round(v, 1) for k, v in times.items()},
+        "mean_size_error_pct": ev.mean_size_error_pct,
+        "scale_bias_pct": ev.scale_bias_pct,
+        "chamfer_m": None if ev.scene is None else ev.scene.chamfer_l1,
+        "points_scored": n_pts,
+    }
+    write_json(
+        out / "demo_summary.json",
+        {
+            k: (None if isinstance(v, float) and not np.isfinite(v) else v)
+            for k, v in summary.items()
+        },
+    )
+    console.print(
+        f"wrote {out}/run/reconstruction.ply, {out}/report.md, {out}/metrics.json "
+        f"in {times['total']:.0f} s ("
+        + ", ".join(f"{k} {v:.0f} s" for k, v in times.items() if k != "total")
+        + ")"
+    )
+    return summary
