@@ -54,10 +54,8 @@ class SelfAttention(nn.Module):
         B, N, C = x.shape
         h = self.num_heads
         qkv = self.qkv(x).view(B, N, 3, h, C // h).permute(2, 0, 3, 1, 4)
-        q, k, v = qkv.unbind(0)
-        q = apply_rope(q, *rope)
-        k = apply_rope(k, *rope)
-        out = F.scaled_dot_product_attention(q, k, v)
+        q, k = apply_rope(qkv[:2], *rope).unbind(0)  # q and k rotated in one pass
+        out = F.scaled_dot_product_attention(q, k, qkv[2])
         return self.proj(_merge(out))
 
 

@@ -97,6 +97,8 @@ class DPTBranch(nn.Module):
         super().__init__()
         self.hooks = tuple(hooks)
         self.patch_size = patch_size
+        #: Memory layout of the feature maps; channels_last speeds up oneDNN/cuDNN convs.
+        self.memory_format = torch.contiguous_format
         self.scratch = _Scratch(layer_dims, feature_dim)
         self.head = nn.Sequential(
             nn.Conv2d(feature_dim, feature_dim // 2, 3, padding=1),
@@ -124,7 +126,9 @@ class DPTBranch(nn.Module):
         for k, hook in enumerate(self.hooks):
             t = tokens[hook]
             B, _, C = t.shape
-            grid = t.transpose(1, 2).reshape(B, C, hp, wp)
+            grid = (
+                t.transpose(1, 2).reshape(B, C, hp, wp).contiguous(memory_format=self.memory_format)
+            )
             maps.append(self.scratch.layer_rn[k](self.act_postprocess[k](grid)))
         sc = self.scratch
         # Coarsest path: crop (not resize) to the ×1 grid; odd grids give one extra row/column.

@@ -42,12 +42,20 @@ def rope_tables(
     # (B, N, 2, half/2) angles for (y, x); each duplicated to fill its rotate-half pair.
     ang = pos.to(torch.float32).unsqueeze(-1) * inv_freq
     ang = torch.cat((ang, ang), dim=-1).flatten(-2)  # (B, N, D): [y-part | x-part]
-    return ang.cos().to(dtype).unsqueeze(1), ang.sin().to(dtype).unsqueeze(1)
+    # The sign of the rotate-half term is folded into the sine table: within each half,
+    # rot(u) = [-u2, u1] = sign * swap(u) with sign = [-1, +1] (see :func:`apply_rope`).
+    sign = torch.ones(2, 2, head_dim // 4, device=pos.device)
+    sign[:, 0] = -1.0
+    sin = ang.sin() * sign.flatten()
+    return ang.cos().to(dtype).unsqueeze(1), sin.to(dtype).unsqueeze(1)
 
 
 def apply_rope(t: torch.Tensor, cos: torch.Tensor, sin: torch.Tensor) -> torch.Tensor:
-    """Rotate per-head vectors ``t`` (B, heads, N, D) with tables from :func:`rope_tables`."""
-    q = t.shape[-1] // 4
-    a, b, c, d = t.split(q, dim=-1)
-    rotated = torch.cat((-b, a, -d, c), dim=-1)
-    return t * cos + rotated * sin
+    """Rotate per-head vectors ``t`` (..., N, D) with tables from :func:`rope_tables`.
+
+    ``t * cos + rot(t) * sin`` with rot(u) = [-u2, u1] in each half; the swap of the two
+    quarters of each half is one ``flip``, the minus sign lives in the sine table.
+    """
+    D = t.shape[-1]
+    swapped = t.unflatten(-1, (2, 2, D // 4)).flip(-2).flatten(-3)
+    return t * cos + swapped * sin
