@@ -84,6 +84,16 @@ def test_round_trip_all_storage_formats(bag, storage):
 
 
 @pytest.mark.parametrize(
+    ("storage", "compression"),
+    [("rosbag1", "lz4"), ("rosbag1", "bz2"), ("mcap", "message"), ("sqlite3", "file")],
+)
+def test_compressed_recordings(tmp_path, storage, compression):
+    spec = BagSpec(storage=storage, compression=compression, n_sonar=3, n_camera=2, tf_rate=5.0)
+    truth = write_bag(tmp_path, spec)
+    _check_exact(_read(truth.path), truth)
+
+
+@pytest.mark.parametrize(
     ("sonar", "storage", "bits16"),
     [("sonar_image", "mcap", False), ("raw", "rosbag1", False), ("projected", "sqlite3", True)],
 )
@@ -241,6 +251,10 @@ def test_wrist_calibration_from_tf(bag):
     fix[:3, :3] = SONAR_AXES["projected"]
     np.testing.assert_allclose(ds.calibration.T_wrist_sonar, T_WRIST_SONAR @ fix, atol=1e-12)
     np.testing.assert_allclose(ds.calibration.T_wrist_camera, T_WRIST_CAMERA, atol=1e-12)
+    # a moving "wrist" (here the world itself) is read at each sensor's first frame
+    ds = _read(truth.path, wrist_frame="world")
+    np.testing.assert_allclose(ds.calibration.T_wrist_sonar, ds.acoustic.frames[0].pose, atol=1e-12)
+    np.testing.assert_allclose(ds.calibration.T_wrist_camera, ds.optical.frames[0].pose, atol=1e-12)
 
 
 def test_missing_tf_is_an_error(bag):

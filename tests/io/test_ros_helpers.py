@@ -57,6 +57,8 @@ class BagSpec:
     distortion: str = "plumb_bob"
     D: tuple[float, ...] = (0.0, 0.0, 0.0, 0.0, 0.0)
     sonar_16bit: bool = False
+    compression: str | None = None
+    """rosbag1: "bz2" / "lz4" chunks; rosbag2: "file" / "message" zstd."""
     targets: bool = False
     """Images are black but for one bright point target (sonar and camera each have one) put
     where the message specifications say it appears: checks the frame conventions end to end."""
@@ -141,15 +143,21 @@ def _camera_info(store, ros1: bool, t: float, spec: BagSpec, truth: BagTruth):
     )
 
 
-def _open_writer(path: Path, storage: str):
+def _open_writer(path: Path, storage: str, compression: str | None = None):
     if storage == "rosbag1":
         from rosbags.rosbag1 import Writer
 
-        return Writer(path)
-    from rosbags.rosbag2 import StoragePlugin, Writer
+        w1 = Writer(path)
+        if compression:
+            w1.set_compression(Writer.CompressionFormat[compression.upper()])
+        return w1
+    from rosbags.rosbag2 import CompressionFormat, CompressionMode, StoragePlugin, Writer
 
     plugin = StoragePlugin.MCAP if storage == "mcap" else StoragePlugin.SQLITE3
-    return Writer(path, version=9, storage_plugin=plugin)
+    w2 = Writer(path, version=9, storage_plugin=plugin)
+    if compression:  # "file" or "message" (zstd)
+        w2.set_compression(CompressionMode[compression.upper()], CompressionFormat.ZSTD)
+    return w2
 
 
 def write_bag(dest: Path, spec: BagSpec, rng_seed: int = 0) -> BagTruth:
@@ -269,7 +277,7 @@ def write_bag(dest: Path, spec: BagSpec, rng_seed: int = 0) -> BagTruth:
 
     msgs.sort(key=lambda m: m[0])
     conns = {}
-    with _open_writer(path, spec.storage) as writer:
+    with _open_writer(path, spec.storage, spec.compression) as writer:
         for t, topic, mtype, msg in msgs:
             if topic not in conns:
                 conns[topic] = writer.add_connection(topic, mtype, typestore=store)

@@ -55,6 +55,11 @@ _SONAR_DTYPES = {
 }
 
 
+def stamp_ns(stamp: Any) -> int:
+    """``builtin_interfaces/Time`` (or ROS 1 time) -> integer nanoseconds (exact)."""
+    return int(stamp.sec) * 1_000_000_000 + int(stamp.nanosec)
+
+
 def stamp_seconds(stamp: Any) -> float:
     """``builtin_interfaces/Time`` (or ROS 1 time) -> float64 seconds."""
     return float(stamp.sec) + float(stamp.nanosec) * 1e-9

@@ -418,6 +418,7 @@ def read_recording(
             "total": sum(c.msgcount for c in meta_conns + sensor_conns),
             "truncated": None,
         }
+        origin_ns = int(reader.start_time) if reader.message_count else 0
         # pass 1: transforms and camera calibration
         tf = TransformBuffer(max_gap=cfg.sync.max_tf_gap, tolerance=cfg.sync.tolerance)
         camera_infos: list[Any] = []
@@ -437,7 +438,7 @@ def read_recording(
                 tf.add(
                     tr.header.frame_id,
                     tr.child_frame_id,
-                    msgs.stamp_seconds(tr.header.stamp),
+                    (msgs.stamp_ns(tr.header.stamp) - origin_ns) * 1e-9,
                     (r.x, r.y, r.z),
                     (q.x, q.y, q.z, q.w),
                     static=static,
@@ -462,6 +463,7 @@ def read_recording(
         streams: dict[str, _Stream] = {}
         if sonar_topic is not None:
             streams[sonar_topic] = _Stream("sonar", sonar_topic, types[sonar_topic], cfg, tf, path)
+            streams[sonar_topic].origin_ns = origin_ns
         if cam_topic is not None:
             if not camera_infos:
                 raise RecordingError(f"{path}: the camera info topic {info_topic} is empty")
@@ -478,6 +480,7 @@ def read_recording(
             }
             streams[cam_topic] = _Stream("camera", cam_topic, types[cam_topic], cfg, tf, path)
             streams[cam_topic].calib = calib
+            streams[cam_topic].origin_ns = origin_ns
         # pass 2: sensor frames, posed as they stream by
         base = cfg.base_frame
         for conn, t_ns, raw in _iterate(reader, sensor_conns, progress, state):
@@ -515,7 +518,7 @@ def read_recording(
     report["frames"] = frames_used
     spans = {}
     for st in streams.values():
-        a, b = st.tf.time_span(st.frame, st.base)
+        a, b = st.tf_span()
         spans[st.kind] = {
             "frames": [st.frames[0].timestamp, st.frames[-1].timestamp],
             "tf": [a, b] if math.isfinite(a) else None,  # None: a static path, valid always
@@ -527,9 +530,7 @@ def read_recording(
     report["time_spans"] = spans
     calib_out = Calibration()
     if cfg.wrist_frame is not None:
-        calib_out = _calibration(
-            tf, cfg, frames_used, acoustic, optical, types.get(sonar_topic or "")
-        )
+        calib_out = _calibration(streams, cfg.wrist_frame, path)
     for st in streams.values():
         rep = st.rep
         if rep.skipped:
@@ -582,7 +583,8 @@ class _Stream:
         self.frames: list = []
         self.times: list[float] = []  # every monotonic sample time (for gaps)
         self.last = -math.inf
-        self.first_t: float | None = None
+        self.origin_ns = 0
+        self.first_rel = 0.0
 
     def add(self, msg, t_ns: int, base: str | None) -> str | None:
         rep, cfg = self.rep, self.cfg
@@ -597,28 +599,29 @@ class _Stream:
         ):
             rep.stride_skipped += 1
             return base
-        stamp = t_ns * 1e-9
+        ns, stamp = t_ns, t_ns * 1e-9
         if cfg.use_header_stamp:
             hs = msg.header.stamp
             if hs.sec == 0 and hs.nanosec == 0:
                 rep.zero_stamp += 1
             else:
-                stamp = msgs.stamp_seconds(hs)
+                ns, stamp = msgs.stamp_ns(hs), msgs.stamp_seconds(hs)
         t = stamp + self.offset
-        if not (math.isfinite(t) and t > self.last):
+        # TF is looked up on the clock relative to the recording start: float64 epoch seconds
+        # resolve only ~0.24 us, relative seconds resolve femtoseconds
+        t_rel = (ns - self.origin_ns) * 1e-9 + self.offset
+        if not (math.isfinite(t_rel) and t_rel > self.last):
             rep.non_monotonic += 1
             return base
-        self.last = t
+        self.last = t_rel
         self.times.append(t)
-        if self.first_t is None:
-            self.first_t = t
         if self.frame is None:
             self.frame = (
                 (cfg.sonar_frame if self.kind == "sonar" else cfg.camera_frame)
                 or msg.header.frame_id
             ).lstrip("/")
             self.base = _resolve_base(self.tf, self.frame, base, self.path)
-        T, ok = self.tf.lookup(self.base, self.frame, np.array([t]))
+        T, ok = self.tf.lookup(self.base, self.frame, np.array([t_rel]))
         if not ok[0]:
             rep.outside_tf += 1
             return self.base
@@ -630,6 +633,8 @@ class _Stream:
             rep.note(str(exc))
             return self.base
         if frame is not None:
+            if not self.frames:
+                self.first_rel = t_rel
             frame.index = len(self.frames)
             self.frames.append(frame)
         return self.base
@@ -671,6 +676,12 @@ class _Stream:
         pose = validate_pose(T, self.path, f"sonar pose at t={t:.6f}")
         return SonarFrame(image=img, timestamp=float(t), pose=pose)
 
+    def tf_span(self) -> tuple[float, float]:
+        """TF time span of this sensor's path, in absolute seconds (-inf, inf if static)."""
+        a, b = self.tf.time_span(self.frame, self.base)
+        o = self.origin_ns * 1e-9
+        return (a + o, b + o) if math.isfinite(a) else (a, b)
+
     def finish(self):
         rep = self.rep
         rep.kept = len(self.frames)
@@ -683,7 +694,7 @@ class _Stream:
                 raise RecordingError(
                     f"{self.path}: no usable {self.kind} message on {self.topic} ({_why(rep)})"
                 )
-            span = self.tf.time_span(self.frame, self.base)
+            span = self.tf_span()
             hint = "--sonar-offset" if self.kind == "sonar" else "--camera-offset"
             raise RecordingError(
                 f"{self.path}: none of the {self.kind} frames on {self.topic} was imported "
@@ -707,22 +718,23 @@ def _resolve_base(tf: TransformBuffer, frame: str, base: str | None, path: Path)
     return base if base is not None else tf.root_of(frame)
 
 
-def _calibration(tf, cfg, frames_used, acoustic, optical, sonar_type) -> Calibration:
+def _calibration(streams: dict[str, _Stream], wrist: str, path: Path) -> Calibration:
+    """Sensor-to-wrist extrinsics from TF at each sensor's first imported frame."""
     cal = Calibration()
-    wrist = cfg.wrist_frame.lstrip("/")
-    if acoustic is not None:
-        t = np.array([acoustic.frames[0].timestamp])
-        T, ok = tf.lookup(wrist, frames_used["sonar"], t)
-        if ok[0]:
-            cal.T_wrist_sonar = T[0] @ msgs.axes_transform(_sonar_axes(cfg, sonar_type or ""))
-    if optical is not None:
-        t = np.array([optical.frames[0].timestamp])
-        T, ok = tf.lookup(wrist, frames_used["camera"], t)
-        if ok[0]:
-            fix = np.eye(4)
-            if cfg.camera_axes == "body":
-                fix[:3, :3] = msgs.BODY_FROM_OPTICAL
-            cal.T_wrist_camera = T[0] @ fix
+    wrist = wrist.lstrip("/")
+    for st in streams.values():
+        T, ok = st.tf.lookup(wrist, st.frame, np.array([st.first_rel]))
+        if not ok[0]:
+            warnings.warn(
+                f"{path}: no TF from {wrist!r} to {st.frame!r} at the first {st.kind} frame; "
+                f"T_wrist_{st.kind} left unset",
+                stacklevel=3,
+            )
+            continue
+        if st.kind == "sonar":
+            cal.T_wrist_sonar = T[0] @ st.T_fix
+        else:
+            cal.T_wrist_camera = T[0] @ st.T_fix
     return cal
 
 
