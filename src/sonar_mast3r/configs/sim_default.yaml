@@ -94,11 +94,11 @@ sonar:
   gain: 10.0
   gamma: 0.5
   floor_level_at_1m: 60.0
-  nearfield_amp: 0.6
+  nearfield_amp: 0.0005
   nearfield_r0: 0.03
   nearfield_decay_m: 0.02
   noise:
-    add_sigma: 0.15
+    add_sigma: 0.08
     mult_sigma: 0.0
     k_nu_floor: 4.0
     k_nu_object: 20.0

@@ -119,7 +119,7 @@ class CameraConfig(_Model):
 
 
 class SonarNoiseConfig(_Model):
-    add_sigma: float = Field(0.15, ge=0.0, description="additive Rayleigh noise (rel. floor)")
+    add_sigma: float = Field(0.08, ge=0.0, description="additive Rayleigh noise (rel. floor)")
     mult_sigma: float = Field(0.0, ge=0.0)
     k_nu_floor: float = Field(4.0, gt=0.0, description="K-distribution shape (floor)")
     k_nu_object: float = Field(20.0, gt=0.0)
@@ -149,7 +149,7 @@ class SonarConfig(_Model):
     gain: float = 10.0
     gamma: float = 0.5
     floor_level_at_1m: float = Field(60.0, description="8-bit value of the floor at 1 m")
-    nearfield_amp: float = 0.6
+    nearfield_amp: float = Field(0.0005, ge=0.0, description="ring-down level re I_ref")
     nearfield_r0: float = 0.03
     nearfield_decay_m: float = 0.02
     noise: SonarNoiseConfig = SonarNoiseConfig()
