@@ -158,12 +158,15 @@ def test_frame_conventions_put_targets_where_they_are(bag, sonar, storage):
     assert hits >= 2
 
 
-def test_bag_without_message_definitions_uses_ours(tmp_path):
-    """Old ROS 2 bags carry no definitions: the reader registers the standard + marine types."""
-    truth = write_bag(tmp_path, BagSpec(storage="sqlite3", sonar="projected"))
+@pytest.mark.parametrize("which", ["all", "sonar"])
+def test_bag_without_message_definitions_uses_ours(tmp_path, which):
+    """Old ROS 2 bags carry no definitions (``all``), some carry only the standard ones
+    (``sonar``): the reader registers the standard and marine types they lack."""
+    truth = write_bag(tmp_path, BagSpec(storage="sqlite3", sonar="projected", n_camera=2))
     db = next(truth.path.glob("*.db3"))
     con = sqlite3.connect(db)
-    con.execute("DELETE FROM message_definitions")
+    where = "" if which == "all" else " WHERE topic_type LIKE 'marine_acoustic_msgs/%'"
+    assert con.execute("DELETE FROM message_definitions" + where).rowcount >= 1
     con.commit()
     con.close()
     _check_exact(_read(truth.path), truth)
@@ -277,6 +280,15 @@ def test_topic_selection_errors(bag):
         read_recording(truth.path, sonar_topic="/sonar/image", sonar_frame="ghost")
     with pytest.raises(ValueError):
         RosImportConfig(sonar_axes="sideways")
+
+
+def test_images_without_camera_info(bag):
+    truth = bag(storage="mcap", camera_info=False)
+    with pytest.warns(UserWarning, match="importing the sonar only"):
+        ds = read_recording(truth.path)
+    assert ds.optical is None and len(ds.acoustic.frames) == 10
+    with pytest.raises(RecordingError, match="no sensor_msgs/CameraInfo for camera topic"):
+        read_recording(truth.path, camera_topic="/camera/image_raw")
 
 
 def test_unknown_image_encoding(tmp_path):

@@ -58,6 +58,7 @@ class BagSpec:
     D: tuple[float, ...] = (0.0, 0.0, 0.0, 0.0, 0.0)
     sonar_16bit: bool = False
     compression: str | None = None
+    camera_info: bool = True
     """rosbag1: "bz2" / "lz4" chunks; rosbag2: "file" / "message" zstd."""
     targets: bool = False
     """Images are black but for one bright point target (sonar and camera each have one) put
@@ -268,13 +269,14 @@ def write_bag(dest: Path, spec: BagSpec, rng_seed: int = 0) -> BagTruth:
         truth.camera_t = np.array([_stamp_s(float(t)) for t in tc])
         msgs.append(
             (
-                float(tc[0]),
+                float(tc[0]) if spec.camera_info else -1.0,
                 "/camera/camera_info",
                 "sensor_msgs/msg/CameraInfo",
                 _camera_info(store, ros1, float(tc[0]), spec, truth),
             )
         )
 
+    msgs = [m for m in msgs if m[0] >= 0]  # (-1: a message left out)
     msgs.sort(key=lambda m: m[0])
     conns = {}
     with _open_writer(path, spec.storage, spec.compression) as writer:

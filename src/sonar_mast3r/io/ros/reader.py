@@ -284,6 +284,15 @@ def _pick_topics(
             # an image topic with a CameraInfo beside it is a camera; others may be sonar views
             paired = [t for t in cands if _sibling_info(t.topic, infos)]
             sel = paired or cands
+            if sel and not infos and sonar is not None:
+                # images but no calibration at all (e.g. a rendered sonar view): sonar only
+                warnings.warn(
+                    f"{info.path}: image topic(s) {', '.join(t.topic for t in sel)} have no "
+                    "sensor_msgs/CameraInfo; importing the sonar only (give --camera-topic and "
+                    "--camera-info-topic to import a camera)",
+                    stacklevel=3,
+                )
+                sel = []
             raw = [t for t in sel if t.msgtype == defs.IMAGE]
             if len(sel) > 1 and len(raw) == 1:
                 sel = raw  # prefer the raw image over its compressed republication
@@ -435,14 +444,17 @@ def read_recording(
             static = conn.topic.rstrip("/").endswith("tf_static")
             for tr in msg.transforms:
                 r, q = tr.transform.translation, tr.transform.rotation
-                tf.add(
-                    tr.header.frame_id,
-                    tr.child_frame_id,
-                    (msgs.stamp_ns(tr.header.stamp) - origin_ns) * 1e-9,
-                    (r.x, r.y, r.z),
-                    (q.x, q.y, q.z, q.w),
-                    static=static,
-                )
+                try:
+                    tf.add(
+                        tr.header.frame_id,
+                        tr.child_frame_id,
+                        (msgs.stamp_ns(tr.header.stamp) - origin_ns) * 1e-9,
+                        (r.x, r.y, r.z),
+                        (q.x, q.y, q.z, q.w),
+                        static=static,
+                    )
+                except RecordingError:  # e.g. a frame published as its own parent
+                    tf_corrupt += 1
         if tf.stats.messages == 0:
             raise RecordingError(
                 f"{path}: the recording's TF topics hold no transform; sensor poses cannot be "
