@@ -33,6 +33,7 @@ app = typer.Typer(
     "(Sonar-MASt3R). Every command reads and writes plain files; see `COMMAND --help`.",
     no_args_is_help=True,
     pretty_exceptions_enable=False,
+    rich_markup_mode="markdown",
     add_completion=False,
 )
 
