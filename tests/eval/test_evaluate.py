@@ -16,7 +16,7 @@ from sonar_mast3r.io.dataset import Dataset, GroundTruth, OpticalPass
 from sonar_mast3r.io.grid import OccupancyGrid
 from tests.eval.conftest import noisy_samples
 
-CFG = EvalConfig(surface_spacing=0.003, max_points=40_000)
+CFG = EvalConfig(surface_spacing=0.004, max_points=30_000, icp_points=10_000)
 
 
 def _camera_path(n=12):
@@ -59,7 +59,7 @@ def prepared(toy_gt):
 def test_metric_run_end_to_end(tmp_path, toy_gt, toy_mesh, prepared):
     ds = _dataset(toy_gt, tmp_path)
     t, T = _camera_path()
-    pts = noisy_samples(toy_mesh, 80_000, 0.0005)
+    pts = noisy_samples(toy_mesh, 60_000, 0.0005)
     _write_run(tmp_path / "run", pts, T[::2], t[::2])
     res = evaluate_run(load_run(tmp_path / "run"), ds, prepared=prepared)
     assert res.method == "toy" and res.produced
@@ -85,7 +85,7 @@ def test_similarity_alignment_recovers_unscaled_run(tmp_path, toy_gt, toy_mesh, 
     S = np.eye(4)
     S[:3, :3] = (1 / 3) * Rotation.from_rotvec([0.2, -0.1, 0.9]).as_matrix()
     S[:3, 3] = [1.0, 2.0, -0.5]
-    pts = noisy_samples(toy_mesh, 80_000, 0.0005) @ S[:3, :3].T + S[:3, 3]
+    pts = noisy_samples(toy_mesh, 60_000, 0.0005) @ S[:3, :3].T + S[:3, 3]
     Te = np.einsum("ij,njk->nik", S, T)
     Te[:, :3, :3] *= 3
     # small trajectory error so the ICP refinement has something to do

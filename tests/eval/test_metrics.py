@@ -25,8 +25,8 @@ def test_sample_surface_density_and_roi(toy_mesh):
 
 
 def test_exact_reconstruction_scores_high(toy_mesh):
-    gt = sample_surface(toy_mesh, 0.004, seed=0)
-    rec = noisy_samples(toy_mesh, 40_000, 0.002)
+    gt = sample_surface(toy_mesh, 0.005, seed=0)
+    rec = noisy_samples(toy_mesh, 30_000, 0.002)
     m = surface_metrics(rec, gt, (0.01, 0.02, 0.05))
     assert m.accuracy.mean < 0.004
     assert m.completeness.mean < 0.005
@@ -35,8 +35,8 @@ def test_exact_reconstruction_scores_high(toy_mesh):
 
 
 def test_noise_and_missing_parts_degrade_the_right_metric(toy_mesh):
-    gt = sample_surface(toy_mesh, 0.004, seed=0)
-    rec = noisy_samples(toy_mesh, 40_000, 0.001)
+    gt = sample_surface(toy_mesh, 0.005, seed=0)
+    rec = noisy_samples(toy_mesh, 30_000, 0.001)
     half = rec[rec[:, 0] < 0.2]  # half the scene missing: completeness suffers, accuracy not
     m_full = surface_metrics(rec, gt, (0.01,))
     m_half = surface_metrics(half, gt, (0.01,))

@@ -8,7 +8,7 @@ from tests.eval.conftest import noisy_samples
 
 
 def test_sizes_of_exact_points(toy_gt, toy_mesh):
-    pts = noisy_samples(toy_mesh, 200_000, 0.0005)
+    pts = noisy_samples(toy_mesh, 120_000, 0.0005)
     table = size_table(pts, toy_gt.objects)
     rows = {r.name: r for r in table.rows}
     assert rows["box"].measured == pytest.approx(0.30, rel=0.02)
@@ -18,7 +18,7 @@ def test_sizes_of_exact_points(toy_gt, toy_mesh):
 
 
 def test_scaled_reconstruction_shows_bias(toy_gt, toy_mesh):
-    pts = noisy_samples(toy_mesh, 200_000, 0.001)
+    pts = noisy_samples(toy_mesh, 120_000, 0.001)
     # shrink every object about its own centre by 20 %: the paper's "biased small" case
     out = pts.copy()
     for o in toy_gt.objects:
@@ -31,7 +31,7 @@ def test_scaled_reconstruction_shows_bias(toy_gt, toy_mesh):
 
 
 def test_outliers_and_floor_do_not_inflate_sizes(toy_gt, toy_mesh):
-    pts = noisy_samples(toy_mesh, 200_000, 0.001)
+    pts = noisy_samples(toy_mesh, 120_000, 0.001)
     rng = np.random.default_rng(0)
     box = toy_gt.objects[0]
     # 40 isolated outliers scattered in the inflated box

@@ -107,9 +107,15 @@ def run_turbidity_benchmark(cfg: BenchmarkConfig, out: str | Path) -> list[Row]:
     """Run the benchmark into ``out``; returns the table rows (also written to disk)."""
     from rich.console import Console
 
-    from sonar_mast3r.acoustic.carve import CarveConfig, carve
+    from sonar_mast3r.acoustic.carve import carve
     from sonar_mast3r.eval.baselines import acoustic_only
-    from sonar_mast3r.eval.demo import DemoConfig, make_backend, run_fusion, sim_config
+    from sonar_mast3r.eval.demo import (
+        DemoConfig,
+        carve_config,
+        make_backend,
+        run_fusion,
+        sim_config,
+    )
     from sonar_mast3r.eval.evaluate import (
         EvalConfig,
         PreparedGroundTruth,
@@ -149,9 +155,7 @@ def run_turbidity_benchmark(cfg: BenchmarkConfig, out: str | Path) -> list[Row]:
     console.print(f"simulated in {time.perf_counter() - t0:.0f} s")
     first = datasets[cfg.presets[0]]
     console.rule("[bold]acoustic grid (once: the sonar does not see turbidity)")
-    carved = carve(
-        first.acoustic, CarveConfig.preset("acoustic", device=str(device)), progress=True
-    )
+    carved = carve(first.acoustic, carve_config(device), progress=True)
     grid = carved.grid
     grid.save(out / "occupancy.npz")
     prepared = PreparedGroundTruth.from_dataset(first, EvalConfig())
@@ -168,7 +172,7 @@ def run_turbidity_benchmark(cfg: BenchmarkConfig, out: str | Path) -> list[Row]:
                 if method == "sonar-mast3r":
                     run_fusion(
                         ds,
-                        grid,
+                        out / "occupancy.npz",
                         run_dir,
                         backend=cfg.backend,
                         checkpoint=cfg.checkpoint,

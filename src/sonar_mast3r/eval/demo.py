@@ -41,6 +41,22 @@ class DemoConfig(BaseModel):
     rrd: bool = Field(True, description="record the run for the rerun viewer (recording.rrd)")
 
 
+#: Range rows taken as the sonar background on simulated data. The published OASIS value is 10,
+#: but the simulator's near-field ring-down (spec-simulator §4.5) fills the first ~15 rows, so
+#: with 10 the background statistics are the ring-down and no return passes the row gate (0
+#: occupied voxels). 30 rows (0.10-0.24 m) are still closer than anything in the tank.
+SIM_EMPTY_RANGES = 30
+
+
+def carve_config(device) -> object:
+    """The acoustic preset (5 cm, exact mode) with the background window for simulated data."""
+    from sonar_mast3r.acoustic.carve import CarveConfig
+
+    base = CarveConfig.preset("acoustic", device=str(device))
+    pre = base.preprocess.model_copy(update={"empty_ranges": SIM_EMPTY_RANGES})
+    return base.model_copy(update={"preprocess": pre})
+
+
 def sim_config(cfg: DemoConfig, ntu: float | None = None, preset: str | None = None):
     """The simulator configuration of the demo scene."""
     from sonar_mast3r.sim import load_config
@@ -75,62 +91,40 @@ def resolve_backend(backend: str, checkpoint: Path | None) -> tuple[str, Path | 
 
 
 def make_backend(backend: str, checkpoint: Path | None, device):
-    """The pointmap backend: classical stereo, or MASt3R from user-supplied weights."""
-    if backend == "stereo":
-        from sonar_mast3r.models.stereo import StereoConfig, default_config_path, load_stereo_config
+    """The pointmap backend (the ``run`` command's choice: stereo, or MASt3R weights)."""
+    from sonar_mast3r.cli.run import build_backend
 
-        p = default_config_path()
-        scfg = load_stereo_config(p) if p.is_file() else StereoConfig()
-        return scfg.setup(device)
-    from sonar_mast3r.models.mast3r import load_model
-
-    return load_model(checkpoint, device=device)
+    return build_backend(backend, checkpoint, str(device))
 
 
 def run_fusion(
     dataset,
-    grid,
+    grid_path: Path,
     out_dir: Path,
     *,
     backend: str,
     checkpoint: Path | None,
     device,
-    fusion_preset: str = "fusion_realtime_cpu",
+    fusion_preset: str | None = "fusion_realtime_cpu",
     rrd: Path | None = None,
     progress: bool = True,
 ) -> dict:
-    """Sonar-MASt3R on ``dataset``'s camera pass with the acoustic ``grid``; writes the run
-    directory (fusion outputs) and returns its ``run.json`` paths."""
-    from sonar_mast3r.fusion.config import load_fusion_config
-    from sonar_mast3r.fusion.outputs import write_outputs
-    from sonar_mast3r.fusion.pipeline import GridDepth, run_offline
+    """Sonar-MASt3R on ``dataset`` (a native dataset on disk) with the acoustic grid at
+    ``grid_path``, through the ``run`` command's own code path; writes the run directory
+    (plus ``rrd`` when given) and returns its ``run.json``."""
+    from sonar_mast3r.cli.run import execute
 
-    fcfg = load_fusion_config(fusion_preset)
-    model = make_backend(backend, checkpoint, device)
-    observer = None
-    if rrd is not None:
-        observer = _rrd_observer(rrd)
-    pipe = fcfg.setup(
-        model, GridDepth(grid, device=device), dataset.optical.camera, device=str(device)
+    return execute(
+        Path(dataset.root),
+        out=Path(out_dir),
+        backend=backend,
+        checkpoint=checkpoint,
+        acoustic=Path(grid_path),
+        config=fusion_preset,
+        viz=f"rrd:{rrd}" if rrd is not None else None,
+        device=str(device),
+        progress=progress,
     )
-    if observer is not None:
-        pipe.observer = observer
-    t0 = time.perf_counter()
-    run_offline(pipe, dataset.optical.frames, progress=progress)
-    wall = time.perf_counter() - t0
-    extra = {"method": "sonar-mast3r", "metric": True, "dataset": str(dataset.root)}
-    if observer is not None and hasattr(observer, "close"):
-        observer.close()
-    return write_outputs(out_dir, pipe, extra=extra, wall_s=wall)
-
-
-def _rrd_observer(path: Path):
-    """The fusion owner's rerun observer recording to ``path`` (None when unavailable)."""
-    try:
-        from sonar_mast3r.viz import rerun_observer  # type: ignore[attr-defined]
-    except ImportError:
-        return None
-    return rerun_observer(f"rrd:{path}")
 
 
 def run_demo(cfg: DemoConfig, out: str | Path) -> dict:
@@ -138,7 +132,7 @@ def run_demo(cfg: DemoConfig, out: str | Path) -> dict:
     import numpy as np
     from rich.console import Console
 
-    from sonar_mast3r.acoustic.carve import CarveConfig, carve
+    from sonar_mast3r.acoustic.carve import carve
     from sonar_mast3r.cli.evaluate import print_size_table
     from sonar_mast3r.eval.evaluate import EvalConfig, PreparedGroundTruth, evaluate_run
     from sonar_mast3r.eval.report import write_report
@@ -166,7 +160,7 @@ def run_demo(cfg: DemoConfig, out: str | Path) -> dict:
 
     console.rule("[bold]2/4 acoustic reconstruction (OASIS carving, 5 cm voxels)")
     t = time.perf_counter()
-    res = carve(ds.acoustic, CarveConfig.preset("acoustic", device=str(device)), progress=True)
+    res = carve(ds.acoustic, carve_config(device), progress=True)
     grid = res.grid
     (out / "acoustic").mkdir(exist_ok=True)
     grid.save(out / "acoustic" / "occupancy.npz")
@@ -177,9 +171,10 @@ def run_demo(cfg: DemoConfig, out: str | Path) -> dict:
     console.rule(f"[bold]3/4 fusion ({backend} backend)")
     t = time.perf_counter()
     rrd = out / "run" / "recording.rrd" if cfg.rrd else None
+    (out / "run").mkdir(exist_ok=True)
     run_fusion(
         ds,
-        grid,
+        out / "acoustic" / "occupancy.npz",
         out / "run",
         backend=backend,
         checkpoint=ckpt,
