@@ -98,12 +98,14 @@ def test_compressed_recordings(tmp_path, storage, compression):
     [("sonar_image", "mcap", False), ("raw", "rosbag1", False), ("projected", "sqlite3", True)],
 )
 def test_sonar_message_types(bag, sonar, storage, bits16):
-    truth = bag(storage=storage, sonar=sonar, sonar_16bit=bits16)
+    truth = bag(storage=storage, sonar=sonar, sonar_16bit=bits16, raw_chunks=3 * (sonar == "raw"))
     ds = _read(truth.path, skip_camera=True)
     assert ds.optical is None
     _check_exact(ds, truth, camera=False)
     tol = 1e-4 if sonar == "raw" else 1e-6  # Oculus bearings are stored at 0.01 degree
     np.testing.assert_allclose(ds.acoustic.geometry.beam_angles(), truth.azimuths, atol=tol)
+    if sonar == "raw":  # pings arrived in 3 chunks each, after a fire message each
+        assert ds.metadata["import"]["sonar"]["other"] == 10
 
 
 @pytest.mark.parametrize(

@@ -9,6 +9,7 @@ ground truth (stamps, images, expected poses) that the reader must reproduce.
 
 from __future__ import annotations
 
+import struct
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -59,6 +60,8 @@ class BagSpec:
     sonar_16bit: bool = False
     compression: str | None = None
     camera_info: bool = True
+    raw_chunks: int = 1
+    """Oculus pings split over this many RawData messages (as a socket reader may publish)."""
     """rosbag1: "bz2" / "lz4" chunks; rosbag2: "file" / "message" zstd."""
     targets: bool = False
     """Images are black but for one bright point target (sonar and camera each have one) put
@@ -217,7 +220,29 @@ def write_bag(dest: Path, spec: BagSpec, rng_seed: int = 0) -> BagTruth:
                 truth.sonar_target = _sonar_target(spec.sonar)
                 img = _draw_sonar_target(spec.sonar, float(t), truth.sonar_target, az, ranges)
             msg, mtype = _sonar_msg(store, ros1, spec, float(t), img, az, ranges, i)
-            msgs.append((float(ts[i]), "/sonar/image", mtype, msg))  # received in order
+            if spec.sonar == "raw" and spec.raw_chunks > 1:
+                # what a socket reader publishes: a fire command out, the ping in pieces
+                Raw = store.types["apl_msgs/msg/RawData"]
+                fire = np.frombuffer(struct.pack("<HHHHHIH", 0x4F53, 0, 0, 0x15, 2, 0, 0), np.uint8)
+                msgs.append(
+                    (
+                        float(ts[i]) - 1e-3,
+                        "/sonar/image",
+                        mtype,
+                        Raw(header=msg.header, direction=0, data=fire),
+                    )
+                )
+                for k, part in enumerate(np.array_split(msg.data, spec.raw_chunks)):
+                    msgs.append(
+                        (
+                            float(ts[i]) + 1e-6 * k,
+                            "/sonar/image",
+                            mtype,
+                            Raw(header=msg.header, direction=1, data=part),
+                        )
+                    )
+            else:
+                msgs.append((float(ts[i]), "/sonar/image", mtype, msg))  # received in order
             truth.sonar_images.append(img)
             truth.sonar_poses.append(wrist_pose(float(t)) @ T_WRIST_SONAR @ fix)
         truth.sonar_t = np.array([_stamp_s(float(t)) for t in stamps])

@@ -33,7 +33,13 @@ from pydantic import BaseModel, ConfigDict, Field
 from sonar_mast3r.errors import ConfigError, RecordingError
 from sonar_mast3r.io.camera import CameraFrame
 from sonar_mast3r.io.dataset import AcousticPass, Calibration, Dataset, OpticalPass
-from sonar_mast3r.io.oculus import is_ping_message, parse_ping, ping_geometry, same_geometry
+from sonar_mast3r.io.oculus import (
+    MAX_MESSAGE_BYTES,
+    is_ping_message,
+    parse_ping,
+    ping_geometry,
+    same_geometry,
+)
 from sonar_mast3r.io.poses import validate_pose
 from sonar_mast3r.io.ros import messages as msgs
 from sonar_mast3r.io.ros import msgdefs as defs
@@ -597,14 +603,16 @@ class _Stream:
         self.last = -math.inf
         self.origin_ns = 0
         self.first_rel = 0.0
+        self._pending: tuple | None = None  # a partial Oculus message (RawData chunks)
+        self._payload = b""
 
     def add(self, msg, t_ns: int, base: str | None) -> str | None:
         rep, cfg = self.rep, self.cfg
-        if self.msgtype == defs.RAW_DATA and not is_ping_message(
-            bytes(np.asarray(msg.data[:16], dtype=np.uint8))
-        ):
-            rep.other += 1  # e.g. the fire messages sent to the sonar
-            return base
+        if self.msgtype == defs.RAW_DATA:
+            got = self._reassemble(msg, t_ns)
+            if got is None:
+                return base
+            msg, t_ns, self._payload = got
         rep.messages += 1
         if (rep.messages - 1) % cfg.stride or (
             cfg.max_frames is not None and len(self.frames) >= cfg.max_frames
@@ -651,6 +659,32 @@ class _Stream:
             self.frames.append(frame)
         return self.base
 
+    def _reassemble(self, msg, t_ns: int):
+        """Whole Oculus ping messages from ``apl_msgs/RawData`` chunks.
+
+        A driver publishes the bytes it read from the sonar's socket; a message may span
+        several RawData messages. Returns ``(first chunk's msg, its time, message bytes)`` once
+        a ping is complete, else None (chunk kept, or not a ping: counted as ``other``).
+        """
+        data = bytes(np.asarray(msg.data, dtype=np.uint8))
+        if self._pending is not None:
+            buf, first, t0, need = self._pending
+            buf += data
+            if len(buf) < need:
+                self._pending = (buf, first, t0, need)
+                return None
+            self._pending = None
+            data, msg, t_ns = buf[:need], first, t0
+        elif len(data) >= 16 and data[:2] == b"\x53\x4f":
+            need = 16 + int.from_bytes(data[10:14], "little")
+            if len(data) < need and need <= MAX_MESSAGE_BYTES:
+                self._pending = (data, msg, t_ns, need)
+                return None
+        if not is_ping_message(data):
+            self.rep.other += 1  # e.g. fire messages sent to the sonar, status messages
+            return None
+        return msg, t_ns, data
+
     def _decode(self, msg, where: str, t: float, T: np.ndarray):
         cfg = self.cfg
         if self.kind == "camera":
@@ -670,7 +704,7 @@ class _Stream:
             return CameraFrame(self.calib.apply(img), float(t), pose)
         ap = math.radians(cfg.elevation_aperture_deg)
         if self.msgtype == defs.RAW_DATA:
-            ping = parse_ping(bytes(np.asarray(msg.data, dtype=np.uint8)), where)
+            ping = parse_ping(self._payload, where)
             g = ping_geometry(ping, ap)
             img = ping.image if ping.image.dtype == np.uint8 else ping.image.astype(np.float32)
         else:
