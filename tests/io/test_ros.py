@@ -388,7 +388,7 @@ def test_load_dataset_dispatches_to_ros(bag):
         load_dataset(truth.path, bogus=1)
 
 
-def test_cli_import_writes_native(tmp_path):
+def test_cli_import_writes_native(tmp_path, capsys):
     from sonar_mast3r.cli.main import main
     from sonar_mast3r.io.native import read_native
 
@@ -398,6 +398,11 @@ def test_cli_import_writes_native(tmp_path):
         main(["import", str(truth.path), "--out", str(out)])
     assert exc.value.code in (0, None)
     _check_exact(read_native(out), truth)
+    capsys.readouterr()
+    with pytest.raises(SystemExit) as exc:
+        main(["import", str(truth.path), "--list"])
+    assert exc.value.code in (0, None)
+    assert "auto-detected: sonar /sonar/image, camera /camera/image_raw" in capsys.readouterr().err
     with pytest.raises(SystemExit) as exc:  # typed error -> exit 2, not a traceback
         main(["import", str(tmp_path / "missing.bag"), "--out", str(tmp_path / "x")])
     assert exc.value.code == 2

@@ -170,7 +170,8 @@ def _list(source: Path, console) -> None:
             highlight=False,
         )
         return
-    from sonar_mast3r.io.ros import inspect_recording
+    from sonar_mast3r.io.ros import RosImportConfig, inspect_recording
+    from sonar_mast3r.io.ros.reader import pick_topics
 
     info = inspect_recording(source)
     table = Table(title=f"{source} ({info.storage}, ROS {info.ros_version})")
@@ -179,6 +180,14 @@ def _list(source: Path, console) -> None:
     for t in info.topics:
         table.add_row(t.topic, t.msgtype, str(t.count))
     console.print(table)
+    console.print(
+        f"time span: {info.start:.3f} .. {info.end:.3f} s ({info.end - info.start:.1f} s)"
+    )
+    try:
+        sonar, cam, cinfo = pick_topics(info, RosImportConfig())
+        console.print(f"auto-detected: sonar {sonar}, camera {cam}, camera info {cinfo}")
+    except RecordingError as exc:
+        console.print(f"auto-detection: {exc}", highlight=False)
 
 
 def _summary(dataset, out: Path, console) -> None:

@@ -245,9 +245,10 @@ def _storage_name(path: Path) -> str:
     return "mcap" if path.suffix == ".mcap" else "sqlite3"
 
 
-def _pick_topics(
+def pick_topics(
     info: RecordingInfo, cfg: RosImportConfig
 ) -> tuple[str | None, str | None, str | None]:
+    """``(sonar topic, camera topic, camera info topic)`` from the options or by type."""
     by_name = {t.topic: t for t in info.topics}
 
     def check(topic: str | None, types: tuple[str, ...], what: str) -> None:
@@ -418,7 +419,7 @@ def read_recording(
             0.0,
             0.0,
         )
-        sonar_topic, cam_topic, info_topic = _pick_topics(info, cfg)
+        sonar_topic, cam_topic, info_topic = pick_topics(info, cfg)
         types = {t.topic: t.msgtype for t in info.topics}
         tf_topics = [t.topic for t in info.topics if t.msgtype in defs.TF_TYPES]
         if not tf_topics:
