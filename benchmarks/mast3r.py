@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import resource
 import statistics
 import time
@@ -51,13 +52,21 @@ def timed(fn: Callable[[], object], runs: int, warmup: int, sync: Callable[[], N
     for _ in range(warmup):
         fn()
         sync()
-    times = []
+    times, cpu = [], []
     for _ in range(runs):
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         fn()
         sync()
         times.append(time.perf_counter() - t0)
-    return {"median_s": statistics.median(times), "min_s": min(times), "runs": times}
+        cpu.append(time.process_time() - c0)
+    # Process CPU time (all threads) is less sensitive to other load on a shared host than
+    # wall time; on an idle machine wall ~ cpu / threads.
+    return {
+        "median_s": statistics.median(times),
+        "min_s": min(times),
+        "cpu_s": statistics.median(cpu),
+        "runs": times,
+    }
 
 
 def main() -> None:
@@ -114,7 +123,11 @@ def main() -> None:
     for name in args.only.split(","):
         r = timed(measures[name], args.runs, args.warmup, sync)
         results[name] = r
-        print(f"{name:>10}: median {r['median_s']:.3f} s  (min {r['min_s']:.3f} s)", flush=True)
+        print(
+            f"{name:>10}: median {r['median_s']:.3f} s  (min {r['min_s']:.3f} s, "
+            f"process CPU {r['cpu_s']:.1f} s, load {os.getloadavg()[0]:.1f})",
+            flush=True,
+        )
     results["peak_rss_mib"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     if dev.type == "cuda":
         results["peak_cuda_mib"] = torch.cuda.max_memory_allocated(dev) / 2**20
