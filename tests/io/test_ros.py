@@ -104,6 +104,9 @@ def test_sonar_message_types(bag, sonar, storage, bits16):
     _check_exact(ds, truth, camera=False)
     tol = 1e-4 if sonar == "raw" else 1e-6  # Oculus bearings are stored at 0.01 degree
     np.testing.assert_allclose(ds.acoustic.geometry.beam_angles(), truth.azimuths, atol=tol)
+    # SonarImage states its vertical aperture (0.35 rad here); others get the default 20 deg
+    ap = ds.acoustic.geometry.elevation_aperture
+    assert ap == pytest.approx(0.35 if sonar == "sonar_image" else np.deg2rad(20.0), rel=1e-6)
     if sonar == "raw":  # pings arrived in 3 chunks each, after a fire message each
         assert ds.metadata["import"]["sonar"]["other"] == 10
 

@@ -53,8 +53,9 @@ def import_recording(
     receive_time: bool = typer.Option(
         False, "--receive-time", help="Use the bag's receive times instead of header stamps."
     ),
-    elevation_aperture: float = typer.Option(
-        20.0, help="Sonar vertical aperture in degrees (recordings do not carry it)."
+    elevation_aperture: float | None = typer.Option(
+        None,
+        help="Sonar vertical aperture in degrees (default: from SonarImage messages, else 20).",
     ),
     sonar_image_order: str = typer.Option(
         "range_major", help="acoustic_msgs/SonarImage intensity order: range_major or beam_major."
@@ -112,7 +113,7 @@ def import_recording(
                 identity_poses=identity_poses,
                 time_offset=sonar_offset,
                 max_gap=max_tf_gap,
-                elevation_aperture=math.radians(elevation_aperture),
+                elevation_aperture=math.radians(elevation_aperture or 20.0),
                 max_frames=max_frames,
                 stride=stride,
             )

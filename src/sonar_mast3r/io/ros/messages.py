@@ -91,6 +91,8 @@ class SonarScan:
     ranges: np.ndarray
     """(n_ranges,) float64 metres, increasing."""
     frequency: float = 0.0
+    elevation_beamwidth: float = 0.0
+    """Vertical aperture (radians) if the message states it (``SonarImage``), else 0."""
 
 
 def _as_intensity(a: np.ndarray) -> np.ndarray:
@@ -167,7 +169,10 @@ def decode_sonar_image(
         image = vals.reshape(ranges.size, az.size)
     else:
         image = vals.reshape(az.size, ranges.size).T
-    return _sorted_scan(image, az, ranges, where, float(msg.frequency))
+    scan = _sorted_scan(image, az, ranges, where, float(msg.frequency))
+    ew = float(msg.elevation_beamwidth)
+    scan.elevation_beamwidth = ew if math.isfinite(ew) and 0 < ew < math.pi else 0.0
+    return scan
 
 
 def scan_geometry(scan: SonarScan, elevation_aperture: float, model: str) -> SonarGeometry:

@@ -47,6 +47,7 @@ from sonar_mast3r.io.sonar import SonarFrame, SonarGeometry
 from sonar_mast3r.io.sync import SyncConfig, TransformBuffer, find_gaps
 
 ROS_SUFFIXES = (".bag", ".db3", ".mcap")
+DEFAULT_ELEVATION_DEG = 20.0  # Oculus M3000d vertical aperture
 
 
 class RosImportConfig(BaseModel):
@@ -75,8 +76,9 @@ class RosImportConfig(BaseModel):
     distortion: Literal["undistort", "ignore"] = "undistort"
     use_header_stamp: bool = True
     """Sensor time from ``header.stamp`` (else the bag's receive time)."""
-    elevation_aperture_deg: float = Field(20.0, gt=0, lt=180)
-    """The sonar's vertical aperture; messages do not carry it (Oculus M3000d: 20 deg)."""
+    elevation_aperture_deg: float | None = Field(None, gt=0, lt=180)
+    """The sonar's vertical aperture; ``None``: ``SonarImage.elevation_beamwidth`` when the
+    messages state it, else 20 deg (Oculus M3000d). Other messages do not carry it."""
     sync: SyncConfig = Field(default_factory=SyncConfig)
     skip_sonar: bool = False
     skip_camera: bool = False
@@ -703,7 +705,7 @@ class _Stream:
                 return None
             pose = validate_pose(T, self.path, f"camera pose at t={t:.6f}")
             return CameraFrame(self.calib.apply(img), float(t), pose)
-        ap = math.radians(cfg.elevation_aperture_deg)
+        ap = math.radians(cfg.elevation_aperture_deg or DEFAULT_ELEVATION_DEG)
         if self.msgtype == defs.RAW_DATA:
             ping = parse_ping(self._payload, where)
             g = ping_geometry(ping, ap)
@@ -713,6 +715,8 @@ class _Stream:
                 scan = msgs.decode_projected_sonar_image(msg, where)
             else:
                 scan = msgs.decode_sonar_image(msg, where, cfg.sonar_image_order)
+            if cfg.elevation_aperture_deg is None and scan.elevation_beamwidth > 0:
+                ap = scan.elevation_beamwidth
             g = msgs.scan_geometry(scan, ap, self.msgtype.split("/")[-1])
             img = scan.image
         if self.geometry is None:
