@@ -226,7 +226,7 @@ def test_read_oculus_with_trajectory(tmp_path):
     rows=st.lists(
         st.tuples(
             st.one_of(st.none(), st.floats(), st.text(max_size=3)),
-            st.one_of(st.binary(max_size=300), st.integers(), st.none()),
+            st.one_of(st.binary(max_size=300), st.integers(-(2**63), 2**63 - 1), st.none()),
         ),
         max_size=5,
     )

@@ -31,6 +31,7 @@ the polar image columns are sorted by increasing bearing.
 from __future__ import annotations
 
 import math
+import mmap
 import sqlite3
 import struct
 import warnings
@@ -471,7 +472,15 @@ def _decode_item_payload(payload: bytes, compression: int, original: int, where:
 
 
 def _read_v1(path: Path) -> OculusLog:
-    data = path.read_bytes()
+    # memory-mapped: logs reach gigabytes; only the items being decoded are copied
+    with path.open("rb") as fh:
+        if path.stat().st_size < 8:
+            raise RecordingError(f"{path}: truncated Oculus log header")
+        with mmap.mmap(fh.fileno(), 0, access=mmap.ACCESS_READ) as data:
+            return _parse_v1(path, data)
+
+
+def _parse_v1(path: Path, data) -> OculusLog:
     stats = LogStats()
     if len(data) < 8:
         raise RecordingError(f"{path}: truncated Oculus log header")
