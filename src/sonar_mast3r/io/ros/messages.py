@@ -170,7 +170,7 @@ def decode_sonar_image(
     else:
         image = vals.reshape(az.size, ranges.size).T
     scan = _sorted_scan(image, az, ranges, where, float(msg.frequency))
-    ew = float(msg.elevation_beamwidth)
+    ew = float(getattr(msg, "elevation_beamwidth", 0.0))
     scan.elevation_beamwidth = ew if math.isfinite(ew) and 0 < ew < math.pi else 0.0
     return scan
 
