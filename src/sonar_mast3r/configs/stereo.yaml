@@ -1,15 +1,17 @@
 # Classical stereo backend (sonar_mast3r.models.stereo.StereoConfig); see docs/stereo.md.
 # Pixel quantities are in full-resolution pixels of the preprocessed (rectified) image.
-flow_preset: fast          # DIS optical flow preset: ultrafast | fast | medium
+flow_preset: medium          # DIS optical flow preset: ultrafast | fast | medium
 flow_scale: 0.5            # flow and geometry at half resolution, upsampled to the image
+flow_min_width: 256        # ... but at least 256 px wide (or the image's width)
 flow_normalize: true       # stretch 1-99 percentile to 0..255 before flow
 desc_scales:               # descriptor scales [Gaussian sigma px, tap spacing px]; d = 8 per scale
   - [1.0, 1]
   - [2.0, 3]
   - [4.0, 6]
-sigma_fb: 1.0              # forward-backward flow error [px] at weight exp(-1)
-sigma_reproj: 1.0          # reprojection (epipolar) error [px] at weight exp(-1)
-parallax_deg: 2.0          # triangulation angle [deg] at weight 1 - exp(-1)
+flow_sigma: 0.3            # flow error [px] of a consistent match
+rel_depth_ref: 0.02        # predicted relative depth error at precision weight 1/2
+sigma_fb: 2.0              # forward-backward flow error [px] at outlier gate exp(-1)
+sigma_reproj: 2.0          # reprojection (epipolar) error [px] at outlier gate exp(-1)
 texture_ref: 0.002         # texture strength [gray levels/px] at weight 1/2
 texture_window: 2.0        # structure tensor window sigma [px]
 c_gain: 9.0                # C = 1 + c_gain * w  (C in [1, 10])

@@ -57,20 +57,24 @@ class StereoConfig(BaseModel):
 
     model_config = ConfigDict(extra="forbid")
 
-    flow_preset: Literal["ultrafast", "fast", "medium"] = "fast"
+    flow_preset: Literal["ultrafast", "fast", "medium"] = "medium"
     """DIS optical-flow preset (OpenCV)."""
     flow_scale: float = Field(0.5, gt=0.0, le=1.0)
-    """Flow is computed on images resized by this factor, then upsampled."""
+    """Flow and geometry are computed on images resized by this factor, then upsampled."""
+    flow_min_width: int = Field(256, ge=8)
+    """...but never narrower than this (or the image): small images keep their resolution."""
     flow_normalize: bool = True
     """Stretch each image's 1-99 percentile range to 0..255 before flow (helps faint texture)."""
     desc_scales: tuple[tuple[float, int], ...] = ((1.0, 1), (2.0, 3), (4.0, 6))
     """Descriptor scales as (Gaussian sigma [px], sampling dilation [px]); 8 dims per scale."""
-    sigma_fb: float = Field(1.0, gt=0.0)
-    """Forward-backward flow error [px] at which the consistency weight is exp(-1)."""
-    sigma_reproj: float = Field(1.0, gt=0.0)
-    """Reprojection (epipolar) error [px] of the triangulated point at weight exp(-1)."""
-    parallax_deg: float = Field(2.0, gt=0.0)
-    """Triangulation angle [deg] at which the angle weight reaches 1 - exp(-1)."""
+    flow_sigma: float = Field(0.3, gt=0.0)
+    """Flow error [px] assumed for a consistent match (DIS accuracy on good texture)."""
+    rel_depth_ref: float = Field(0.02, gt=0.0)
+    """Predicted relative depth error at which the precision weight is 1/2."""
+    sigma_fb: float = Field(2.0, gt=0.0)
+    """Forward-backward flow error [px] at which the outlier gate is exp(-1) (occlusions)."""
+    sigma_reproj: float = Field(2.0, gt=0.0)
+    """Reprojection (epipolar) error [px] at which the outlier gate is exp(-1) (wrong match)."""
     texture_ref: float = Field(2e-3, gt=0.0)
     """Texture strength [gray levels (0..1) per pixel] at which the texture weight is 1/2."""
     texture_window: float = Field(2.0, gt=0.0)
@@ -214,41 +218,73 @@ def texture_weight(gray: np.ndarray, cfg: StereoConfig, scale: float = 1.0) -> n
     return t2 / (t2 + cfg.texture_ref**2)
 
 
+Planes = tuple[torch.Tensor, torch.Tensor, torch.Tensor]
+"""A 3-vector field as three (B, H, W) planes (x, y, z): cheaper than (B, H, W, 3) on CPU."""
+
+
+def _bview(x: torch.Tensor) -> torch.Tensor:
+    return x.view(-1, 1, 1)
+
+
+def _ray_planes(K: torch.Tensor, u: torch.Tensor, v: torch.Tensor) -> Planes:
+    """Unit rays through pixels ``(u, v)`` (broadcastable to (B, H, W)) of pinhole ``K``."""
+    x = (u - _bview(K[:, 0, 2])) / _bview(K[:, 0, 0])
+    y = (v - _bview(K[:, 1, 2])) / _bview(K[:, 1, 1])
+    inv = torch.rsqrt(x * x + y * y + 1.0)
+    return x * inv, y * inv, inv.expand_as(x * y)
+
+
+def _rotate(R: torch.Tensor, p: Planes) -> Planes:
+    """(B, 3, 3) rotation applied to planes."""
+    return tuple(  # type: ignore[return-value]
+        _bview(R[:, i, 0]) * p[0] + _bview(R[:, i, 1]) * p[1] + _bview(R[:, i, 2]) * p[2]
+        for i in range(3)
+    )
+
+
+def _grid(B: int, H: int, W: int, like: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Pixel-centre coordinates u (1, 1, W) and v (1, H, 1), broadcastable to (B, H, W)."""
+    u = torch.arange(W, device=like.device, dtype=like.dtype).view(1, 1, W)
+    v = torch.arange(H, device=like.device, dtype=like.dtype).view(1, H, 1)
+    return u, v
+
+
 def pixel_rays(K: torch.Tensor, height: int, width: int) -> torch.Tensor:
     """Unit rays through the pixel centres, (B, 3, 3) intrinsics -> (B, H, W, 3), camera frame."""
-    v, u = torch.meshgrid(
-        torch.arange(height, device=K.device, dtype=K.dtype),
-        torch.arange(width, device=K.device, dtype=K.dtype),
-        indexing="ij",
-    )
-    return rays_from_pixels(K, torch.stack((u, v), -1).expand(K.shape[0], -1, -1, -1))
+    u, v = _grid(K.shape[0], height, width, K)
+    x, y, z = _ray_planes(K, u, v)
+    return torch.stack(torch.broadcast_tensors(x, y, z), -1)
 
 
-def rays_from_pixels(K: torch.Tensor, uv: torch.Tensor) -> torch.Tensor:
-    """(B, ..., 2) pixels with (B, 3, 3) pinhole intrinsics -> (B, ..., 3) unit rays."""
-    shape = (K.shape[0],) + (1,) * (uv.dim() - 2)
-    fx, fy = K[:, 0, 0].view(shape), K[:, 1, 1].view(shape)
-    cx, cy = K[:, 0, 2].view(shape), K[:, 1, 2].view(shape)
-    d = torch.stack(
-        ((uv[..., 0] - cx) / fx, (uv[..., 1] - cy) / fy, torch.ones_like(uv[..., 0])), -1
-    )
-    return d / d.norm(dim=-1, keepdim=True)
+def sample_flow(flow: torch.Tensor, u: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
+    """Bilinearly sample (B, H, W, 2) flow at pixels (u, v), each (B, H, W) -> (B, H, W, 2).
 
-
-def sample_flow(flow: torch.Tensor, uv: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-    """Bilinearly sample (B, H, W, 2) flow at (B, H, W, 2) pixels -> (flow, in-image mask)."""
+    Outside the image the border value is returned; callers mask those pixels.
+    """
     _, H, W, _ = flow.shape
-    gx = (uv[..., 0] + 0.5) * (2.0 / W) - 1.0  # align_corners=False <=> pixel centres
-    gy = (uv[..., 1] + 0.5) * (2.0 / H) - 1.0
-    out = F.grid_sample(
+    grid = torch.stack(((u + 0.5) * (2.0 / W) - 1.0, (v + 0.5) * (2.0 / H) - 1.0), -1)
+    out = F.grid_sample(  # align_corners=False <=> integer coordinates are pixel centres
         flow.permute(0, 3, 1, 2),
-        torch.stack((gx, gy), -1),
+        grid,
         mode="bilinear",
         padding_mode="border",
         align_corners=False,
     )
-    inside = (uv[..., 0] >= 0) & (uv[..., 0] <= W - 1) & (uv[..., 1] >= 0) & (uv[..., 1] <= H - 1)
-    return out.permute(0, 2, 3, 1), inside
+    return out.permute(0, 2, 3, 1)
+
+
+def _midpoint(d_a: Planes, d_b: Planes, t: Planes) -> tuple[torch.Tensor, ...]:
+    b = d_a[0] * d_b[0] + d_a[1] * d_b[1] + d_a[2] * d_b[2]
+    d = d_a[0] * t[0] + d_a[1] * t[1] + d_a[2] * t[2]
+    e = d_b[0] * t[0] + d_b[1] * t[1] + d_b[2] * t[2]
+    # |d_a x d_b|^2 = 1 - b^2 without the cancellation of 1 - b^2 at small angles.
+    cx = d_a[1] * d_b[2] - d_a[2] * d_b[1]
+    cy = d_a[2] * d_b[0] - d_a[0] * d_b[2]
+    cz = d_a[0] * d_b[1] - d_a[1] * d_b[0]
+    den = cx * cx + cy * cy + cz * cz
+    s_a = (d - b * e) / den
+    s_b = b * s_a - e
+    return s_a, s_b, b, den
 
 
 def triangulate_midpoint(
@@ -266,14 +302,8 @@ def triangulate_midpoint(
         ``|s_a d_a - (t_ab + s_b d_b)|``; ``cos_par`` (B, H, W): cosine of the ray angle.
         Parallel rays give non-finite distances (callers mask them by the angle).
     """
-    t = t_ab.view(-1, 1, 1, 3)
-    b = (d_a * d_b).sum(-1)
-    d = (d_a * t).sum(-1)
-    e = (d_b * t).sum(-1)
-    # |d_a x d_b|^2 = 1 - b^2 without the cancellation of 1 - b^2 at small angles.
-    den = torch.linalg.cross(d_a, d_b).square().sum(-1)
-    s_a = (d - b * e) / den
-    s_b = b * s_a - e
+    t = tuple(_bview(t_ab[:, k]) for k in range(3))
+    s_a, s_b, b, _ = _midpoint(d_a.unbind(-1), d_b.unbind(-1), t)  # type: ignore[arg-type]
     return s_a, s_b, b
 
 
@@ -281,10 +311,10 @@ def triangulate_midpoint(
 class PairGeometry:
     """Per-pixel result of :func:`flow_pointmap` for the pixels of image a (frame a)."""
 
-    X: torch.Tensor
-    """(B, H, W, 3) point on each pixel's ray, metric, frame a (fallback where invalid)."""
+    depth: torch.Tensor
+    """(B, H, W) distance along each pixel's ray [m] (``fallback_depth`` where invalid)."""
     w: torch.Tensor
-    """(B, H, W) geometric weight in [0, 1] (consistency x reprojection x angle x validity)."""
+    """(B, H, W) geometric weight in [0, 1] (precision x consistency gates x validity)."""
     fb_error: torch.Tensor
     """(B, H, W) forward-backward flow error [full-resolution px]."""
     reproj_error: torch.Tensor
@@ -305,10 +335,23 @@ def flow_pointmap(
 ) -> PairGeometry:
     """Triangulate image a's pixels from dense flow and the known relative pose.
 
+    Each pixel p of a is matched to ``q = p + flow_ab(p)`` in b; the two rays are intersected
+    by the midpoint method (:func:`triangulate_midpoint`) and the point is kept on p's ray.
+    The weight ``w`` is a depth-precision term times two outlier gates:
+
+    * ``1 / (1 + (r / rel_depth_ref)^2)`` with the predicted relative depth error
+      ``r = e / (f * angle)``: ``e = sqrt(flow_sigma^2 + e_fb^2 / 4 + e_rep^2)`` [px] is the
+      flow error, ``f * angle`` the parallax in pixels (depth error grows as the ray angle
+      shrinks: small baselines, pixels near the epipole);
+    * ``exp(-(e_fb / sigma_fb)^2)``, the forward-backward error ``|flow_ab(p) + flow_ba(q)|``
+      (occlusions, mismatches);
+    * ``exp(-(e_rep / sigma_reproj)^2)``, the distance between q and the reprojection of the
+      point into b (flow off the epipolar line of the known pose: a wrong match or pose).
+
     Args:
-        flow_ab: (B, H, W, 2) flow a -> b in pixels (pixel p of a matches p + flow in b).
+        flow_ab: (B, H, W, 2) flow a -> b in pixels.
         flow_ba: (B, H, W, 2) flow b -> a, for the forward-backward check.
-        K: (B, 3, 3) pinhole intrinsics shared by both images.
+        K: (B, 3, 3) pinhole intrinsics of these (flow-resolution) images, shared by a and b.
         T_ab: (B, 4, 4) pose of camera b in camera a's frame (``p_a = T_ab p_b``).
         cfg: thresholds (pixel errors in full-resolution pixels).
         pixel_scale: size of the flow image relative to the full-resolution image; pixel
@@ -318,24 +361,21 @@ def flow_pointmap(
     dt = flow_ab.dtype
     K = K.to(dt)
     R = T_ab[:, :3, :3].to(dt)
-    t = T_ab[:, :3, 3].to(dt)
-    v, u = torch.meshgrid(
-        torch.arange(H, device=flow_ab.device, dtype=dt),
-        torch.arange(W, device=flow_ab.device, dtype=dt),
-        indexing="ij",
-    )
-    p = torch.stack((u, v), -1).expand(B, -1, -1, -1)
-    q = p + flow_ab
-    back, inside = sample_flow(flow_ba, q)
-    fb = (flow_ab + back).norm(dim=-1) / pixel_scale
+    t = tuple(_bview(T_ab[:, k, 3].to(dt)) for k in range(3))
+    u, v = _grid(B, H, W, flow_ab)
+    qu = u + flow_ab[..., 0]
+    qv = v + flow_ab[..., 1]
+    back = sample_flow(flow_ba, qu, qv)
+    fb = torch.sqrt((flow_ab[..., 0] + back[..., 0]) ** 2 + (flow_ab[..., 1] + back[..., 1]) ** 2)
+    inside = (qu >= 0) & (qu <= W - 1) & (qv >= 0) & (qv <= H - 1)
 
-    d_a = rays_from_pixels(K, p)
-    d_b = torch.einsum("bij,bhwj->bhwi", R, rays_from_pixels(K, q))
-    s_a, s_b, cos_par = triangulate_midpoint(d_a, d_b, t)
-    par = torch.acos(cos_par.clamp(-1.0, 1.0))
+    d_a = _ray_planes(K, u, v)
+    d_b = _rotate(R, _ray_planes(K, qu, qv))
+    s_a, s_b, cos_par, sin2 = _midpoint(d_a, d_b, t)
+    par = torch.atan2(torch.sqrt(sin2), cos_par)
     valid = (
         inside
-        & (cos_par < math.cos(1e-4))
+        & (par > 1e-4)
         & torch.isfinite(s_a)
         & (s_a > cfg.min_depth)
         & (s_a < cfg.max_depth)
@@ -343,32 +383,28 @@ def flow_pointmap(
         & (s_b < cfg.max_depth)
     )
     depth = torch.where(valid, s_a, torch.full_like(s_a, cfg.fallback_depth))
-    X = d_a * depth.unsqueeze(-1)
 
     # Reprojection of the on-ray point into image b: a flow vector off the epipolar line
-    # cannot be triangulated exactly and betrays a wrong match.
-    Xb = torch.einsum("bji,bhwj->bhwi", R, X - t.view(B, 1, 1, 3))  # R^T (X - t)
-    zb = Xb[..., 2].clamp_min(1e-6)
-    ub = K[:, 0, 0].view(B, 1, 1) * Xb[..., 0] / zb + K[:, 0, 2].view(B, 1, 1)
-    vb = K[:, 1, 1].view(B, 1, 1) * Xb[..., 1] / zb + K[:, 1, 2].view(B, 1, 1)
-    rep = torch.where(
-        valid,
-        (torch.stack((ub, vb), -1) - q).norm(dim=-1) / pixel_scale,
-        torch.full_like(s_a, float("inf")),
-    )
-
+    # cannot be triangulated exactly and betrays a wrong match. X_b = R^T (X_a - t).
+    X = tuple(d_a[k] * depth - t[k] for k in range(3))
+    Xb = _rotate(R.transpose(1, 2), X)  # type: ignore[arg-type]
+    zb = Xb[2].clamp_min(1e-6)
+    du = _bview(K[:, 0, 0]) * Xb[0] / zb + _bview(K[:, 0, 2]) - qu
+    dv = _bview(K[:, 1, 1]) * Xb[1] / zb + _bview(K[:, 1, 2]) - qv
+    rep = torch.where(valid, torch.sqrt(du * du + dv * dv), torch.full_like(s_a, float("inf")))
+    fb = fb / pixel_scale
+    rep = rep / pixel_scale
+    # Expected relative depth error: flow error over the parallax in full-resolution pixels.
+    f_full = _bview(K[:, 0, 0]) / pixel_scale
+    e_flow = torch.sqrt(cfg.flow_sigma**2 + 0.25 * fb * fb + rep * rep)
+    rel_err = e_flow / (f_full * par).clamp_min(1e-9)
     w = (
         torch.exp(-((fb / cfg.sigma_fb) ** 2))
         * torch.exp(-((rep / cfg.sigma_reproj) ** 2))
-        * (1.0 - torch.exp(-((par / math.radians(cfg.parallax_deg)) ** 2)))
+        / (1.0 + (rel_err / cfg.rel_depth_ref) ** 2)
     )
     w = torch.where(valid & torch.isfinite(w), w, torch.zeros_like(w))
-    return PairGeometry(X=X, w=w, fb_error=fb, reproj_error=rep, parallax=par, valid=valid)
-
-
-# --------------------------------------------------------------------------------------------
-# The backend
-# --------------------------------------------------------------------------------------------
+    return PairGeometry(depth=depth, w=w, fb_error=fb, reproj_error=rep, parallax=par, valid=valid)
 
 
 @dataclass
@@ -394,17 +430,17 @@ def scale_intrinsics(K: torch.Tensor, sx: float, sy: float) -> torch.Tensor:
 
 
 def _upsample(x: torch.Tensor, H: int, W: int) -> torch.Tensor:
-    """(B, h, w) -> (B, H, W) bilinear, pixel-centre aligned."""
+    """(B, C, h, w) -> (B, C, H, W) bilinear, pixel-centre aligned."""
     if x.shape[-2:] == (H, W):
         return x
-    return F.interpolate(x.unsqueeze(1), size=(H, W), mode="bilinear", align_corners=False)[:, 0]
+    return F.interpolate(x, size=(H, W), mode="bilinear", align_corners=False)
 
 
 def _filled_depth(geo: PairGeometry, fallback: float) -> torch.Tensor:
-    """Ray depth (B, h, w) with invalid pixels set to the image's median valid depth."""
-    depth = geo.X.norm(dim=-1)
+    """Ray depth (B, h, w) with invalid pixels set to the image's median valid depth, so that
+    upsampling does not blend valid depths with the arbitrary fallback."""
     out = []
-    for d, v in zip(depth, geo.valid, strict=True):
+    for d, v in zip(geo.depth, geo.valid, strict=True):
         fill = d[v].median() if bool(v.any()) else d.new_tensor(fallback)
         out.append(torch.where(v, d, fill))
     return torch.stack(out)
@@ -440,7 +476,8 @@ class StereoModel(PointmapModel):
         return self._dis
 
     def _flow_size(self, H: int, W: int) -> tuple[int, int]:
-        s = self.config.flow_scale
+        cfg = self.config
+        s = max(cfg.flow_scale, min(1.0, cfg.flow_min_width / W))
         return max(8, round(H * s)), max(8, round(W * s))
 
     def encode(self, img: torch.Tensor) -> EncodedImage:
@@ -516,19 +553,28 @@ class StereoModel(PointmapModel):
             K_small = scale_intrinsics(K[sel], w / W, h / H)
             gi = flow_pointmap(fwd, bwd, K_small, T_sel, cfg, w / W)
             gj = flow_pointmap(bwd, fwd, K_small, torch.linalg.inv(T_sel), cfg, w / W)
-            depth_i[sel] = _upsample(_filled_depth(gi, cfg.fallback_depth), H, W)
-            depth_j[sel] = _upsample(_filled_depth(gj, cfg.fallback_depth), H, W)
-            w_i[sel] = _upsample(gi.w, H, W)
-            w_j[sel] = _upsample(gj.w, H, W)
-        rays = pixel_rays(K.to(torch.float32), H, W)
-        X_ii = rays * depth_i.unsqueeze(-1)
-        # Points of image j, triangulated in frame j, expressed in frame i.
+            up = _upsample(
+                torch.stack(
+                    (
+                        _filled_depth(gi, cfg.fallback_depth),
+                        _filled_depth(gj, cfg.fallback_depth),
+                        gi.w,
+                        gj.w,
+                    ),
+                    1,
+                ),
+                H,
+                W,
+            )
+            depth_i[sel], depth_j[sel], w_i[sel], w_j[sel] = up.unbind(1)
+        u, v = _grid(B, H, W, w_i)
+        r = _ray_planes(K.to(torch.float32), u, v)
+        X_ii = torch.stack([c * depth_i for c in r], -1)
+        # Points of image j, triangulated in frame j, expressed in frame i: R X_jj + t.
         R = T_ij[:, :3, :3].to(torch.float32)
         t = T_ij[:, :3, 3].to(torch.float32)
-        X_ji = (
-            torch.bmm((rays * depth_j.unsqueeze(-1)).view(B, -1, 3), R.transpose(1, 2))
-            + t.view(B, 1, 3)
-        ).view(B, H, W, 3)
+        X_ji = _rotate(R, tuple(c * depth_j for c in r))  # type: ignore[arg-type]
+        X_ji = torch.stack([X_ji[k] + _bview(t[:, k]) for k in range(3)], -1)
         return PairPrediction(
             X_ii=X_ii,
             X_ji=X_ji,
