@@ -401,6 +401,9 @@ def test_cli_import_writes_native(tmp_path, capsys):
         main(["import", str(truth.path), "--out", str(out)])
     assert exc.value.code in (0, None)
     _check_exact(read_native(out), truth)
+    with pytest.raises(SystemExit) as exc:  # an existing output is kept
+        main(["import", str(truth.path), "--out", str(out)])
+    assert exc.value.code == 2
     capsys.readouterr()
     with pytest.raises(SystemExit) as exc:
         main(["import", str(truth.path), "--list"])

@@ -97,6 +97,10 @@ def import_recording(
         return
     if out is None:
         raise RecordingError("--out DATASET is required (or use --list to inspect SOURCE)")
+    if out.exists() and not overwrite:  # fail before a long read, not after it
+        from sonar_mast3r.errors import DatasetError
+
+        raise DatasetError(out, "already exists (pass --overwrite to replace it)")
     from sonar_mast3r.io.sync import SyncConfig
 
     sync = SyncConfig(sonar_offset=sonar_offset, camera_offset=camera_offset, max_tf_gap=max_tf_gap)
