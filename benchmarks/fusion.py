@@ -88,10 +88,14 @@ def bench_pipeline(args, dev) -> None:
         f"config={args.config} image={pipe.W}x{pipe.H} query_stride={cfg.matching.query_stride}"
     )
     print(f"  modes: {pipe.summary()['modes']}, keyframes {len(pipe.map)}")
-    print(f"  {'stage':10s} {'mean ms':>9s} {'median ms':>10s}")
+    print(f"  {'stage':10s} {'mean ms':>9s} {'median ms':>10s} {'mean CPU ms':>12s}")
     for s in STAGES:
         v = [r.ms.get(s, 0.0) for r in rows]
-        print(f"  {s:10s} {statistics.fmean(v):9.1f} {statistics.median(v):10.1f}")
+        c = [r.cpu_ms.get(s, 0.0) for r in rows]
+        print(
+            f"  {s:10s} {statistics.fmean(v):9.1f} {statistics.median(v):10.1f} "
+            f"{statistics.fmean(c):12.1f}"
+        )
     print(
         f"  end to end: {n / wall:.2f} frames/s wall, {n / max(cpu, 1e-9):.2f} frames per "
         f"CPU-second ({n} frames, {wall:.1f} s wall, {cpu:.1f} s CPU)"
@@ -114,17 +118,19 @@ def bench_matching(args, dev, cfg) -> None:
         ("projection + descriptor refinement", p),
     ):
         match(X1, X2, D, D, query_idx=q, params=params)
-        ts = []
+        ts, cs = [], []
         for _ in range(args.repeats):
             if dev.type == "cuda":
                 torch.cuda.synchronize()
-            t = time.perf_counter()
+            t, c = time.perf_counter(), time.process_time()
             match(X1, X2, D, D, query_idx=q, params=params)
             if dev.type == "cuda":
                 torch.cuda.synchronize()
             ts.append(1e3 * (time.perf_counter() - t))
+            cs.append(1e3 * (time.process_time() - c))
         print(
-            f"matching  {label}: {statistics.median(ts):.1f} ms median "
+            f"matching  {label}: {statistics.median(ts):.1f} ms median wall, "
+            f"{statistics.median(cs):.1f} ms CPU "
             f"({q.numel()} queries, {W}x{H}, radius {params.radius}, "
             f"dilation {params.dilation_max})"
         )
@@ -173,14 +179,14 @@ def bench_graph(args, dev, cfg) -> None:
         )
         for k, v in poses.items()
     }
-    t = time.perf_counter()
+    t, c = time.perf_counter(), time.process_time()
     rep = fg.optimize(est, nodes)
-    dt = time.perf_counter() - t
+    dt, dc = time.perf_counter() - t, time.process_time() - c
     print(
         f"gauss-newton  {K} keyframes, {len(fg.factors)} factors x {q.numel()} pixels, "
         f"{rep.iterations[0]} iterations: {1e3 * dt:.0f} ms "
         f"({1e3 * dt / max(rep.iterations[0], 1):.0f} "
-        "ms per iteration)"
+        f"ms per iteration); {1e3 * dc:.0f} ms CPU"
     )
 
 

@@ -1,8 +1,9 @@
-# CPU real-time preset: sparser matching queries and a smaller descriptor window
-# (>= 5 frames/s with the classical backend at 512x384 on 2 cores; benchmarks/fusion.py).
+# CPU real-time preset: sparser matching queries (every 6th pixel in u and v: 5 440 at 512x384),
+# a smaller descriptor window, fewer RANSAC hypotheses and GN iterations. Target: >= 5 frames/s
+# with the classical backend at 512x384 on 2 cores (measure with benchmarks/fusion.py).
 inherit: fusion.yaml
 matching:
-  query_stride: 4
+  query_stride: 6
   radius: 2
   dilation_max: 3
 scale:

@@ -109,6 +109,9 @@ class FrameResult:
     reference: int | None = None
     """Frame index of the reference the frame was matched against."""
     ms: dict[str, float] = field(default_factory=dict)
+    cpu_ms: dict[str, float] = field(default_factory=dict)
+    """CPU time of this process per stage (all threads); on a shared machine wall time
+    overstates the cost, CPU time does not."""
     note: str | None = None
 
     def to_json(self) -> dict[str, Any]:
@@ -138,17 +141,21 @@ class _Timer:
     def __init__(self, device: torch.device) -> None:
         self.device = device
         self.ms: dict[str, float] = {}
+        self.cpu_ms: dict[str, float] = {}
         self._t = 0.0
+        self._c = 0.0
 
     def start(self) -> None:
         self._t = time.perf_counter()
+        self._c = time.process_time()
 
     def lap(self, name: str) -> None:
         if self.device.type == "cuda":
             torch.cuda.synchronize(self.device)
-        now = time.perf_counter()
+        now, cpu = time.perf_counter(), time.process_time()
         self.ms[name] = self.ms.get(name, 0.0) + 1e3 * (now - self._t)
-        self._t = now
+        self.cpu_ms[name] = self.cpu_ms.get(name, 0.0) + 1e3 * (cpu - self._c)
+        self._t, self._c = now, cpu
 
 
 class Pipeline:
@@ -286,7 +293,7 @@ class Pipeline:
         """Process one camera frame (measured pose in ``frame.pose``) and return its record."""
         timer = _Timer(self.device)
         timer.start()
-        t_all = time.perf_counter()
+        t_all, c_all = time.perf_counter(), time.process_time()
         try:
             T_Wf = validate_pose(frame.pose, f"frame {frame.index}", "camera pose")
         except PoseError as exc:
@@ -305,6 +312,8 @@ class Pipeline:
             res = self._step_track(frame, T_Wf, img, enc, D_A, timer, info)
         res.ms = {k: round(v, 3) for k, v in timer.ms.items()}
         res.ms["total"] = round(1e3 * (time.perf_counter() - t_all), 3)
+        res.cpu_ms = {k: round(v, 3) for k, v in timer.cpu_ms.items()}
+        res.cpu_ms["total"] = round(1e3 * (time.process_time() - c_all), 3)
         self.results.append(res)
         if self.observer is not None:
             self.observer.on_frame(self, frame, info)
