@@ -65,15 +65,17 @@ def to_tensor(img: np.ndarray) -> torch.Tensor:
     return torch.from_numpy(np.ascontiguousarray(img)).permute(2, 0, 1)[None].float() / 127.5 - 1
 
 
-def timed(fn, runs: int, warmup: int) -> float:
+def timed(fn, runs: int, warmup: int) -> tuple[float, float]:
+    """Median wall-clock seconds and median process CPU seconds (all threads) of ``fn()``."""
     for _ in range(warmup):
         fn()
-    times = []
+    wall, cpu = [], []
     for _ in range(runs):
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         fn()
-        times.append(time.perf_counter() - t0)
-    return statistics.median(times)
+        wall.append(time.perf_counter() - t0)
+        cpu.append(time.process_time() - c0)
+    return statistics.median(wall), statistics.median(cpu)
 
 
 def speed(cfg: StereoConfig, runs: int, warmup: int) -> dict:
@@ -82,13 +84,15 @@ def speed(cfg: StereoConfig, runs: int, warmup: int) -> dict:
     a, b = to_tensor(img_i), to_tensor(img_j)
     T, Kt = torch.from_numpy(T_ij)[None], torch.from_numpy(K)[None]
     kf = model.encode(a)
-    res = {
-        "encode_s": timed(lambda: model.encode(b), runs, warmup),
-        "track_s": timed(lambda: model.predict_encoded(kf, model.encode(b), T, Kt), runs, warmup),
-        "pair_s": timed(lambda: model.predict(a, b, T, Kt), runs, warmup),
-    }
     enc_b = model.encode(b)
-    res["predict_encoded_s"] = timed(lambda: model.predict_encoded(kf, enc_b, T, Kt), runs, warmup)
+    res = {}
+    for key, fn in (
+        ("encode", lambda: model.encode(b)),
+        ("predict_encoded", lambda: model.predict_encoded(kf, enc_b, T, Kt)),
+        ("track", lambda: model.predict_encoded(kf, model.encode(b), T, Kt)),
+        ("pair", lambda: model.predict(a, b, T, Kt)),
+    ):
+        res[f"{key}_s"], res[f"{key}_cpu_s"] = timed(fn, runs, warmup)
     p = model.predict(a, b, T, Kt)
     depth = p.X_ii[0, :, :, 2].numpy()  # the plane is z = 0.6 in frame i
     conf = p.C_i[0].numpy() > 2
@@ -212,15 +216,13 @@ def main() -> None:
             f"stereo backend, {W}x{H}, {args.threads} threads, DIS {cfg.flow_preset}, "
             f"flow scale {cfg.flow_scale}"
         )
-        print(f"  encode           {s['encode_s'] * 1e3:7.1f} ms")
-        print(f"  predict_encoded  {s['predict_encoded_s'] * 1e3:7.1f} ms")
-        print(
-            f"  track (enc+pred) {s['track_s'] * 1e3:7.1f} ms  = {s['track_pairs_per_s']:.1f} "
-            "pairs/s"
-        )
-        print(
-            f"  pair (2 enc+pred){s['pair_s'] * 1e3:7.1f} ms  = {s['pair_pairs_per_s']:.1f} pairs/s"
-        )
+        for key in ("encode", "predict_encoded", "track", "pair"):
+            wall, cpu = s[key + "_s"] * 1e3, s[key + "_cpu_s"] * 1e3
+            line = f"  {key:16s} {wall:7.1f} ms wall {cpu:7.1f} ms cpu"
+            if key in ("track", "pair"):
+                line += f"  = {s[key + '_pairs_per_s']:.1f} pairs/s"
+            print(line)
+        print("  (track = encode the new frame + predict against a cached keyframe encoding)")
         print(
             f"  plane: median rel z error {s['plane_median_rel_z_error']:.4f} on "
             f"{s['plane_confident_fraction']:.0%} confident pixels"

@@ -6,8 +6,8 @@ flow_min_width: 256        # ... but at least 256 px wide (or the image's width)
 flow_normalize: true       # stretch 1-99 percentile to 0..255 before flow
 desc_scales:               # descriptor scales [Gaussian sigma px, tap spacing px]; d = 8 per scale
   - [1.0, 1]
-  - [2.0, 3]
-  - [4.0, 6]
+  - [2.0, 2]
+  - [4.0, 4]
 flow_sigma: 0.3            # flow error [px] of a consistent match
 rel_depth_ref: 0.02        # predicted relative depth error at precision weight 1/2
 sigma_fb: 2.0              # forward-backward flow error [px] at outlier gate exp(-1)

@@ -65,7 +65,7 @@ class StereoConfig(BaseModel):
     """...but never narrower than this (or the image): small images keep their resolution."""
     flow_normalize: bool = True
     """Stretch each image's 1-99 percentile range to 0..255 before flow (helps faint texture)."""
-    desc_scales: tuple[tuple[float, int], ...] = ((1.0, 1), (2.0, 3), (4.0, 6))
+    desc_scales: tuple[tuple[float, int], ...] = ((1.0, 1), (2.0, 2), (4.0, 4))
     """Descriptor scales as (Gaussian sigma [px], sampling dilation [px]); 8 dims per scale."""
     flow_sigma: float = Field(0.3, gt=0.0)
     """Flow error [px] assumed for a consistent match (DIS accuracy on good texture)."""
@@ -144,45 +144,80 @@ def _dct3_rows() -> np.ndarray:
     return (c / np.linalg.norm(c, axis=1, keepdims=True)).astype(np.float32)
 
 
+def _pyramid_level(sigma: float, r: int, max_level: int = 3) -> int:
+    """Coarsest pyramid level where a scale (sigma, r) keeps an integer spacing and sigma >= 1."""
+    lvl = 0
+    while lvl < max_level and r % 2 ** (lvl + 1) == 0 and sigma / 2 ** (lvl + 1) >= 1.0:
+        lvl += 1
+    return lvl
+
+
+def _ncc_planes(g: np.ndarray, sigma: float, r: int) -> list[np.ndarray]:
+    """(h, w) image -> 8 planes: zero-mean 3x3 patch (spacing r, blur sigma) in DCT-AC terms."""
+    border = cv2.BORDER_REFLECT_101
+    c = _dct3_rows()
+    g = cv2.GaussianBlur(g, (0, 0), sigma, borderType=border)
+    taps = []
+    for k in range(3):
+        t = np.zeros(2 * r + 1, np.float32)
+        t[::r] = c[k]
+        taps.append(t)
+    hx = [cv2.filter2D(g, -1, t[None, :], borderType=border) for t in taps]
+    return [cv2.filter2D(hx[m], -1, taps[k][:, None], borderType=border) for k, m in _dct3_ac()]
+
+
+def _norm(planes: list[np.ndarray]) -> np.ndarray:
+    acc = planes[0] * planes[0]
+    for p in planes[1:]:
+        acc += p * p
+    return np.sqrt(acc)
+
+
 def dense_descriptors(
-    gray: np.ndarray, scales: tuple[tuple[float, int], ...] = ((1.0, 1), (2.0, 3), (4.0, 6))
+    gray: np.ndarray, scales: tuple[tuple[float, int], ...] = ((1.0, 1), (2.0, 2), (4.0, 4))
 ) -> np.ndarray:
     """Fixed multi-scale normalised-patch descriptors, (H, W) gray -> (H, W, 8 * S), unit norm.
 
-    For each scale ``(sigma, r)`` the image is Gaussian-blurred with ``sigma`` and sampled on a
-    3x3 grid with spacing ``r`` around the pixel; the 9 samples, minus their mean, are expressed
-    in the 8 AC functions of the orthonormal 3x3 DCT-II (an isometry of the zero-mean subspace,
-    computed as separable dilated filters) and normalised to unit length. The S blocks are
-    concatenated and divided by sqrt(S), so ``<D_a, D_b>`` is the mean over scales of the
-    zero-mean normalised cross-correlation (NCC) of the two sampled patches: invariant to local
-    brightness and contrast, sharp at the fine scale and smooth at the coarse ones, which the
-    coarse-to-fine descriptor refinement (spec-mast3r-slam section 5.4) needs. Borders are
-    reflected. A patch with no contrast at any scale gets the constant unit vector.
+    For each scale ``(sigma, r)`` (full-resolution pixels) the image is Gaussian-blurred with
+    ``sigma`` and sampled on a 3x3 grid with spacing ``r`` around the pixel; the 9 samples,
+    minus their mean, are expressed in the 8 AC functions of the orthonormal 3x3 DCT-II (an
+    isometry of the zero-mean subspace, computed as separable dilated filters) and normalised
+    to unit length. The S blocks are concatenated and divided by sqrt(S), so ``<D_a, D_b>`` is
+    the mean over scales of the zero-mean normalised cross-correlation (NCC) of the two sampled
+    patches: invariant to local brightness and contrast, sharp at the fine scale and smooth at
+    the coarse ones, which the coarse-to-fine descriptor refinement (spec-mast3r-slam section
+    5.4) needs. Coarse scales are computed on an image pyramid (2x area downsampling, so
+    ``(2, 2)`` is ``(1, 1)`` at half resolution) and upsampled bilinearly, which is cheaper and
+    nearly identical because those blocks vary smoothly. Borders are reflected. A block with
+    no contrast is zero (the others are rescaled to keep unit norm); a pixel with no contrast
+    at any scale gets the constant unit vector.
     """
     H, W = gray.shape
-    c = _dct3_rows()
-    out = np.empty((8 * len(scales), H, W), np.float32)
-    count = np.zeros((H, W), np.int32)
-    border = cv2.BORDER_REFLECT_101
-    for s, (sigma, r) in enumerate(scales):
-        g = cv2.GaussianBlur(gray, (0, 0), sigma, borderType=border)
-        taps = []
-        for k in range(3):
-            t = np.zeros(2 * r + 1, np.float32)
-            t[::r] = c[k]
-            taps.append(t)
-        hx = [cv2.filter2D(g, -1, t[None, :], borderType=border) for t in taps]
-        blk = out[8 * s : 8 * s + 8]
-        for ch, (k, m) in enumerate(_dct3_ac()):
-            blk[ch] = cv2.filter2D(hx[m], -1, taps[k][:, None], borderType=border)
-        n = np.sqrt(np.einsum("chw,chw->hw", blk, blk))
-        live = n > 1e-6
-        blk *= np.where(live, 1.0 / np.maximum(n, 1e-6), 0.0).astype(np.float32)
-        count += live
-    # Each live block has unit norm, so the total norm is sqrt(number of live blocks).
-    out *= np.where(count > 0, 1.0 / np.sqrt(np.maximum(count, 1)), 0.0).astype(np.float32)
-    out[:, count == 0] = np.float32(1.0 / math.sqrt(len(out)))
-    return np.ascontiguousarray(out.transpose(1, 2, 0))
+    pyramid = [np.ascontiguousarray(gray, dtype=np.float32)]
+    blocks, live = [], []
+    for sigma, r in scales:
+        lvl = _pyramid_level(sigma, r)
+        while len(pyramid) <= lvl:
+            p = pyramid[-1]
+            size = (max(1, (p.shape[1] + 1) // 2), max(1, (p.shape[0] + 1) // 2))
+            pyramid.append(cv2.resize(p, size, interpolation=cv2.INTER_AREA))
+        f = 2**lvl
+        planes = _ncc_planes(pyramid[lvl], sigma / f, r // f)
+        if lvl:
+            planes = [cv2.resize(p, (W, H), interpolation=cv2.INTER_LINEAR) for p in planes]
+        n = _norm(planes)
+        ok = n > 1e-6
+        inv = np.where(ok, 1.0 / np.maximum(n, 1e-6), 0.0).astype(np.float32)
+        blocks.append((planes, inv))
+        live.append(ok)
+    count = np.sum(live, axis=0, dtype=np.float32)
+    total = np.where(count > 0, 1.0 / np.sqrt(np.maximum(count, 1.0)), 0.0).astype(np.float32)
+    out = np.empty((H, W, 8 * len(scales)), np.float32)
+    for s, (planes, inv) in enumerate(blocks):
+        scale = inv * total
+        out[..., 8 * s : 8 * s + 8] = cv2.merge([p * scale for p in planes])
+    out[count == 0] = np.float32(1.0 / math.sqrt(out.shape[-1]))
+    return out
 
 
 def texture_strength(gray: np.ndarray, window: float = 2.0) -> np.ndarray:
