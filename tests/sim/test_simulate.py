@@ -42,6 +42,11 @@ def test_same_seed_same_bytes_and_sweep_reuse(tmp_path):
     simulate(cfg, tmp_path / "b")
     da, db = _digest(tmp_path / "a"), _digest(tmp_path / "b")
     assert da == db and any(k.startswith("optical/images") for k in da)
+    simulate(cfg.with_updates(workers=1), tmp_path / "s")  # threads do not change the frames
+    ds1 = _digest(tmp_path / "s")
+    assert {k: v for k, v in ds1.items() if k != "meta.json"} == {
+        k: v for k, v in da.items() if k != "meta.json"
+    }
     other = simulate(cfg.with_updates(seed=1), tmp_path / "c")
     dc = _digest(tmp_path / "c")
     assert dc["acoustic/frames/000000.npz"] != da["acoustic/frames/000000.npz"]

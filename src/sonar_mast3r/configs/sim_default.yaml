@@ -42,9 +42,9 @@ lamp:
     - 0.0
   beam_exponent: 2.0
   rgb:
-  - 0.85
+  - 0.8
+  - 0.95
   - 1.0
-  - 0.9
 ambient:
   level: 0.05
   mu0: 1.0
@@ -62,9 +62,10 @@ camera:
     prnu: 0.01
     adc_bits: 10
     jpeg_quality: 85
+    awb_clamp: 0.15
     ref_electrons: 5000.0
   exposure:
-    target: 0.18
+    target: 0.05
     t_min_ms: 0.1
     t_max_ms: 30.0
     gain_max: 16.0
@@ -185,3 +186,4 @@ ground_truth:
   - 0.6
   camera_depth: true
 device: cpu
+workers: 2

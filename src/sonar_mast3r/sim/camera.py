@@ -249,7 +249,7 @@ class CameraRenderer:
         levels = 2**s.adc_bits - 1
         dn = np.round(np.clip(e * gain / s.full_well, 0, 1) * levels) / levels
         means = dn.reshape(-1, 3).mean(0) + 1e-9
-        awb = np.clip(means[1] / means, 0.7, 1.3)
+        awb = np.clip(means[1] / means, 1 - s.awb_clamp, 1 + s.awb_clamp)
         dn = np.clip(dn * awb, 0, 1)
         if self.cfg.camera.gamma_srgb:
             dn = np.where(dn <= 0.0031308, 12.92 * dn, 1.055 * np.power(dn, 1 / 2.4) - 0.055)

@@ -64,7 +64,7 @@ class LampConfig(_Model):
 
     offsets_m: tuple[tuple[float, float, float], ...] = ((-0.12, 0.0, 0.0), (0.12, 0.0, 0.0))
     beam_exponent: float = Field(2.0, ge=0.0, description="P(psi) = cos^m psi")
-    rgb: tuple[float, float, float] = (0.85, 1.0, 0.9)
+    rgb: tuple[float, float, float] = (0.8, 0.95, 1.0)
 
 
 class AmbientConfig(_Model):
@@ -80,13 +80,14 @@ class SensorConfig(_Model):
     prnu: float = 0.01
     adc_bits: int = 10
     jpeg_quality: int = Field(85, ge=0, le=100, description="0 disables JPEG compression")
+    awb_clamp: float = Field(0.15, ge=0.0, le=1.0, description="gray-world AWB gain limit")
     ref_electrons: float = Field(
         5000.0, description="electrons from a rho=0.3 card at 0.5 m in clear water at 10 ms"
     )
 
 
 class ExposureConfig(_Model):
-    target: float = Field(0.18, gt=0.0, lt=1.0, description="mean green (linear) aimed at")
+    target: float = Field(0.05, gt=0.0, lt=1.0, description="mean green (linear) aimed at")
     t_min_ms: float = 0.1
     t_max_ms: float = 30.0
     gain_max: float = 16.0
@@ -272,6 +273,7 @@ class SimConfig(_Model):
     scene: SceneConfig = SceneConfig()
     ground_truth: GroundTruthConfig = GroundTruthConfig()
     device: str = "cpu"
+    workers: int = Field(2, ge=1, le=64, description="threads rendering frames in parallel")
 
     @field_validator("name")
     @classmethod

@@ -190,13 +190,12 @@ def forward_scatter(
     for zs in slabs:  # a few slabs, not a pixel loop
         sigma = optics.theta_fs / math.sqrt(3) * math.sqrt(max(1.0, b_g * zs)) * focal_px
         blurred.append(cv2.GaussianBlur(J, (0, 0), sigmaX=max(sigma, 0.3)) if sigma > 0.3 else J)
-    k = np.clip(np.interp(z, slabs, np.arange(len(slabs))), 0, len(slabs) - 1)
-    lo = np.floor(k).astype(int)
-    hi = np.minimum(lo + 1, len(slabs) - 1)
-    w = (k - lo)[..., None]
-    stack = np.stack(blurred)  # (S, H, W, 3)
-    rows, cols = np.indices(z.shape)
-    halo = stack[lo, rows, cols] * (1 - w) + stack[hi, rows, cols] * w
+    # hat-function weights of each slab at the pixel's depth (linear between slabs)
+    k = np.interp(z, slabs, np.arange(len(slabs), dtype=np.float32)).astype(np.float32)
+    halo = np.zeros_like(J)
+    for i, blur in enumerate(blurred):
+        w = np.maximum(0.0, 1.0 - np.abs(k - i))
+        halo += w[..., None] * blur
     a, b, c = iop.a, iop.b, iop.c
     frac = np.exp(-(a + (1 - optics.eta) * b) * z[..., None]) - np.exp(-c * z[..., None])
     return (halo * np.clip(frac, 0, None)).astype(np.float32)

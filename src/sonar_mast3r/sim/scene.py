@@ -54,7 +54,7 @@ MATERIALS: dict[str, dict] = {
     "wall": {"albedo": (0.55, 0.55, 0.55), "mu_db": -19.6, "spec": 30.0, "texel": 0.004},
     "water_surface": {"albedo": (0.02, 0.03, 0.04), "mu_db": -60.0, "spec": 0.0, "texel": 0.01},
     "concrete": {"albedo": (0.38, 0.37, 0.35), "mu_db": -21.6, "spec": 0.0, "texel": 0.0007},
-    "hdpe": {"albedo": (0.05, 0.15, 0.45), "mu_db": -31.6, "spec": 5.0, "texel": 0.0008},
+    "hdpe": {"albedo": (0.02, 0.05, 0.16), "mu_db": -31.6, "spec": 5.0, "texel": 0.0008},
     "rope": {"albedo": (0.55, 0.45, 0.20), "mu_db": -30.8, "spec": 0.0, "texel": 0.0005},
     "rock": {"albedo": (0.33, 0.32, 0.30), "mu_db": -20.0, "spec": 0.0, "texel": 0.0008},
     "polycarbonate": {"albedo": (0.60, 0.62, 0.65), "mu_db": -28.5, "spec": 10.0, "texel": 0.0007},
@@ -438,12 +438,14 @@ def _tile(material: str, seed: int, n: int) -> np.ndarray:
     m = np.ones((n, n), np.float32)
     tint = np.zeros((n, n, 3), np.float32)
     if material == "sediment":
-        ids, edge = _worley(rng, n, (n // 6) ** 2 // 4)
-        cell_val = rng.uniform(-0.45, 0.45, ids.max() + 1)[ids]
-        cell_hue = rng.normal(0, 0.04, (ids.max() + 1, 3))[ids]
-        crev = np.clip(edge / 2.5, 0, 1)
-        grains = (rng.uniform(size=(n, n)) < 0.01) * rng.uniform(-0.6, 0.6, (n, n))
-        m = (1 + 0.15 * lo + cell_val + 0.1 * hi + grains) * (0.35 + 0.65 * crev)
+        # gravel: rounded pebbles (~16 mm) of varied grey-brown tones with dark gaps
+        ids, edge = _worley(rng, n, (n // 8) ** 2)
+        n_cells = ids.max() + 1
+        cell_val = rng.lognormal(0.0, 0.45, n_cells)[ids] - 1.0
+        cell_hue = rng.normal(0, 0.03, (n_cells, 3))[ids]
+        dome = np.clip(edge / 4.0, 0, 1) ** 0.6
+        grains = (rng.uniform(size=(n, n)) < 0.02) * rng.uniform(-0.5, 0.8, (n, n))
+        m = (1 + 0.1 * lo + cell_val + 0.12 * hi + grains) * (0.15 + 0.85 * dome)
         tint = cell_hue
     elif material == "wall":
         m = 1 + 0.05 * lo + 0.02 * hi
@@ -455,7 +457,7 @@ def _tile(material: str, seed: int, n: int) -> np.ndarray:
         m = 1 + 0.12 * lo + spk + 0.15 * hi - 0.5 * pores
         if material == "rock":
             veins = np.exp(-np.abs(_periodic_fbm(rng, n, 1.4, 2.0)) * 12)
-            m = m + 0.5 * veins
+            m = m + 0.15 * veins
     elif material == "brick":
         m = 1 + 0.12 * lo + 0.14 * hi
         tint = 0.08 * lo[..., None] * np.array([0.2, 0.5, 0.6])

@@ -166,21 +166,47 @@ class Simulator:
 
     # ------------------------------------------------------------------ passes
 
+    def _ordered(self, fn, n: int, bar, task):
+        """``fn(i)`` for i in 0..n-1 on ``config.workers`` threads (Embree, NumPy and OpenCV
+        release the GIL), yielded in order with a bounded look-ahead; results are identical to
+        a serial run because every frame draws from its own random stream."""
+        from concurrent.futures import ThreadPoolExecutor
+
+        w = self.config.workers
+        if w <= 1:
+            for i in range(n):
+                yield fn(i)
+                bar.advance(task)
+            return
+        with ThreadPoolExecutor(w) as ex:
+            pending = {}
+            nxt = 0
+            for i in range(n):
+                while nxt < n and len(pending) < 2 * w:
+                    pending[nxt] = ex.submit(fn, nxt)
+                    nxt += 1
+                yield pending.pop(i).result()
+                bar.advance(task)
+
     def acoustic_pass(self, progress: bool = False) -> AcousticPass:
         """The sonar sweep (turbidity-independent)."""
         sr = self.sonar_renderer
         _, t_log, true, meas = self.sonar_poses
+        seed = self.config.seed
+
+        def ping(i: int) -> np.ndarray:
+            return sr.render(true[i], stream(seed, "sonar_noise", i))
+
         frames = []
         with _progress(progress) as bar:
             task = bar.add_task("sonar pings", total=len(true))
-            for i in range(len(true)):
-                img = sr.render(true[i], stream(self.config.seed, "sonar_noise", i))
+            for i, img in enumerate(self._ordered(ping, len(true), bar, task)):
                 frames.append(SonarFrame(img, float(t_log[i]), meas[i].copy(), index=i))
-                bar.advance(task)
         return AcousticPass(sr.geometry, frames)
 
     def optical_passes(self, ntus: Sequence[float], progress: bool = False) -> list[OpticalPass]:
-        """One camera pass per turbidity level; every frame is cast once and shaded per level."""
+        """One camera pass per turbidity level; every frame is cast once and shaded per level
+        (radiance in parallel, then the sensor with its auto-exposure state in frame order)."""
         from sonar_mast3r.sim.camera import AutoExposure
 
         cr = self.camera_renderer
@@ -190,22 +216,30 @@ class Simulator:
         ae = [AutoExposure(c) for _ in ntus]
         gaps = c.camera.turbid_gaps
         n_sub = c.camera.motion_blur_subframes
+        eff = [
+            [next((g.ntu for g in gaps if g.start <= i < g.stop), n) for n in ntus]
+            for i in range(len(true))
+        ]
+        for row in eff:
+            for n in row:
+                cr.medium(n)  # build the LUTs before the threads start
+
+        def render(i: int):
+            gbs = [cr.gbuffer(true[i])]
+            if n_sub > 1:
+                gbs += [cr.gbuffer(T) for T in self._blur_poses(i, n_sub)]
+            depth = gbs[0].gt_depth() if c.ground_truth.camera_depth else None
+            Ls = [sum(cr.radiance(gb, cr.medium(n)) for gb in gbs) / len(gbs) for n in eff[i]]
+            return depth, Ls
+
         with _progress(progress) as bar:
             task = bar.add_task("camera frames", total=len(true))
-            for i in range(len(true)):
-                gbs = [cr.gbuffer(true[i])]
-                if n_sub > 1:
-                    gbs += [cr.gbuffer(T) for T in self._blur_poses(i, n_sub)]
-                depth = gbs[0].gt_depth() if c.ground_truth.camera_depth else None
-                for k, ntu in enumerate(ntus):
-                    eff = next((g.ntu for g in gaps if g.start <= i < g.stop), ntu)
-                    med = cr.medium(eff)
-                    L = sum(cr.radiance(gb, med) for gb in gbs) / len(gbs)
+            for i, (depth, Ls) in enumerate(self._ordered(render, len(true), bar, task)):
+                for k, L in enumerate(Ls):
                     img, _ = cr.sensor(L, ae[k], stream(c.seed, "camera_noise", i))
                     frames[k].append(
                         CameraFrame(img, float(t_log[i]), meas[i].copy(), index=i, depth=depth)
                     )
-                bar.advance(task)
         return [OpticalPass(cr.camera, f) for f in frames]
 
     def _blur_poses(self, i: int, n_sub: int) -> list[np.ndarray]:
