@@ -112,6 +112,7 @@ def run_turbidity_benchmark(cfg: BenchmarkConfig, out: str | Path) -> list[Row]:
     from sonar_mast3r.eval.demo import (
         DemoConfig,
         carve_config,
+        fusion_config_file,
         make_backend,
         run_fusion,
         sim_config,
@@ -125,6 +126,7 @@ def run_turbidity_benchmark(cfg: BenchmarkConfig, out: str | Path) -> list[Row]:
     from sonar_mast3r.eval.optical_only import OpticalOnlyConfig, optical_only
     from sonar_mast3r.eval.report import plot_turbidity, write_report
     from sonar_mast3r.eval.rundir import load_run
+    from sonar_mast3r.fusion.config import load_fusion_config
     from sonar_mast3r.io.atomic import write_json, write_text
     from sonar_mast3r.runtime import resolve_device
     from sonar_mast3r.sim import PRESET_NTU, simulate_turbidity_sweep
@@ -159,6 +161,8 @@ def run_turbidity_benchmark(cfg: BenchmarkConfig, out: str | Path) -> list[Row]:
     grid = carved.grid
     grid.save(out / "occupancy.npz")
     prepared = PreparedGroundTruth.from_dataset(first, EvalConfig())
+    cam = first.optical.camera
+    fusion_file = fusion_config_file(out, cfg.backend, "fusion_realtime_cpu", cam.width, cam.height)
     rows: list[Row] = []
     for p in cfg.presets:
         ds = datasets[p]
@@ -177,6 +181,7 @@ def run_turbidity_benchmark(cfg: BenchmarkConfig, out: str | Path) -> list[Row]:
                         backend=cfg.backend,
                         checkpoint=cfg.checkpoint,
                         device=device,
+                        fusion_preset=fusion_file,
                     )
                     res = evaluate_run(load_run(run_dir), ds, prepared=prepared)
                 elif method == "acoustic-only":
@@ -189,7 +194,10 @@ def run_turbidity_benchmark(cfg: BenchmarkConfig, out: str | Path) -> list[Row]:
                         ds.optical.camera,
                         model,
                         run_dir,
-                        OpticalOnlyConfig(frame_stride=cfg.optical_only_stride),
+                        OpticalOnlyConfig(
+                            fusion=load_fusion_config(fusion_file),
+                            frame_stride=cfg.optical_only_stride,
+                        ),
                         progress=True,
                         device=device,
                     )

@@ -34,27 +34,18 @@ class DemoConfig(BaseModel):
     seed: int = 0
     device: str = "auto"
     objects: tuple[str, ...] = DEMO_OBJECTS
-    camera_rate_hz: float = Field(5.0, gt=0, description="camera frames per second simulated")
-    sonar_frames: int = Field(150, gt=0)
+    camera_rate_hz: float = Field(3.0, gt=0, description="camera frames per second simulated")
+    sonar_frames: int = Field(120, gt=0)
     sim_preset: str = "tiny"
     fusion_preset: str = "fusion_realtime_cpu"
     rrd: bool = Field(True, description="record the run for the rerun viewer (recording.rrd)")
 
 
-#: Range rows taken as the sonar background on simulated data. The published OASIS value is 10,
-#: but the simulator's near-field ring-down (spec-simulator §4.5) fills the first ~15 rows, so
-#: with 10 the background statistics are the ring-down and no return passes the row gate (0
-#: occupied voxels). 30 rows (0.10-0.24 m) are still closer than anything in the tank.
-SIM_EMPTY_RANGES = 30
-
-
 def carve_config(device) -> object:
-    """The acoustic preset (5 cm, exact mode) with the background window for simulated data."""
+    """The packaged acoustic preset (OASIS exact mode, the paper's 5 cm voxels)."""
     from sonar_mast3r.acoustic.carve import CarveConfig
 
-    base = CarveConfig.preset("acoustic", device=str(device))
-    pre = base.preprocess.model_copy(update={"empty_ranges": SIM_EMPTY_RANGES})
-    return base.model_copy(update={"preprocess": pre})
+    return CarveConfig.preset("acoustic", device=str(device))
 
 
 def sim_config(cfg: DemoConfig, ntu: float | None = None, preset: str | None = None):
@@ -95,6 +86,24 @@ def make_backend(backend: str, checkpoint: Path | None, device):
     from sonar_mast3r.cli.run import build_backend
 
     return build_backend(backend, checkpoint, str(device))
+
+
+def fusion_config_file(out_dir: Path, backend: str, preset: str, width: int, height: int) -> str:
+    """The fusion preset to run, as a YAML file in ``out_dir``: ``preset`` itself, except that
+    the classical backend works at the camera's own resolution (MASt3R needs 512x384; stereo
+    gains nothing from upsampling a smaller image)."""
+    from sonar_mast3r.fusion.config import preset_path
+
+    if backend != "stereo":
+        return preset
+    import yaml
+
+    from sonar_mast3r.io.atomic import write_text
+
+    path = Path(out_dir) / "fusion_demo.yaml"
+    body = {"inherit": str(preset_path(preset)), "rectify": {"width": width, "height": height}}
+    write_text(path, yaml.safe_dump(body, sort_keys=False))
+    return str(path)
 
 
 def run_fusion(
@@ -179,7 +188,9 @@ def run_demo(cfg: DemoConfig, out: str | Path) -> dict:
         backend=backend,
         checkpoint=ckpt,
         device=device,
-        fusion_preset=cfg.fusion_preset,
+        fusion_preset=fusion_config_file(
+            out, backend, cfg.fusion_preset, ds.optical.camera.width, ds.optical.camera.height
+        ),
         rrd=rrd,
     )
     times["fusion"] = time.perf_counter() - t
