@@ -63,6 +63,11 @@ class StereoConfig(BaseModel):
     """Flow and geometry are computed on images resized by this factor, then upsampled."""
     flow_min_width: int = Field(256, ge=8)
     """...but never narrower than this (or the image): small images keep their resolution."""
+    flow_prior_depth: float | None = Field(0.6, gt=0.0)
+    """Depth [m] of the fronto-parallel plane whose homography pre-warps the second image
+    before flow (typical standoff; ``None``: rotation only). Guides DIS through large,
+    rotational and forward (scale-changing) motion; the result does not depend on it beyond
+    that guidance."""
     flow_normalize: bool = True
     """Stretch each image's 1-99 percentile range to 0..255 before flow (helps faint texture)."""
     desc_scales: tuple[tuple[float, int], ...] = ((1.0, 1), (2.0, 2), (4.0, 4))
@@ -442,6 +447,34 @@ def flow_pointmap(
     return PairGeometry(depth=depth, w=w, fb_error=fb, reproj_error=rep, parallax=par, valid=valid)
 
 
+def plane_homography(K: np.ndarray, T_ab: np.ndarray, depth: float | None) -> np.ndarray:
+    """3x3 map from pixels of a to pixels of b for the plane ``z = depth`` in frame a.
+
+    ``x_b ~ K (R_ba + t_ba n^T / depth) K^-1 x_a`` with ``n = (0, 0, 1)`` and
+    ``T_ba = T_ab^-1``; ``depth=None`` gives the infinite homography (rotation only).
+    """
+    T_ba = np.linalg.inv(T_ab)
+    M = T_ba[:3, :3].copy()
+    if depth is not None:
+        M[:, 2] += T_ba[:3, 3] / depth
+    return K @ M @ np.linalg.inv(K)
+
+
+def compose_homography_flow(flow: np.ndarray, Hm: np.ndarray) -> np.ndarray:
+    """Flow (h, w, 2) from a to ``b(Hm x)`` -> flow from a to b: ``q = Hm (p + flow(p))``."""
+    h, w = flow.shape[:2]
+    u = np.arange(w, dtype=np.float64)[None, :] + flow[..., 0]
+    v = np.arange(h, dtype=np.float64)[:, None] + flow[..., 1]
+    den = Hm[2, 0] * u + Hm[2, 1] * v + Hm[2, 2]
+    den = np.where(np.abs(den) < 1e-9, 1e-9, den)
+    qu = (Hm[0, 0] * u + Hm[0, 1] * v + Hm[0, 2]) / den
+    qv = (Hm[1, 0] * u + Hm[1, 1] * v + Hm[1, 2]) / den
+    out = np.empty_like(flow)
+    out[..., 0] = qu - np.arange(w)[None, :]
+    out[..., 1] = qv - np.arange(h)[:, None]
+    return out
+
+
 @dataclass
 class StereoFeatures:
     """Per-image cache of :class:`StereoModel` (opaque to callers)."""
@@ -545,12 +578,30 @@ class StereoModel(PointmapModel):
         )
         return EncodedImage(image=img, features=feats)
 
-    def _flows(self, a: list[np.ndarray], b: list[np.ndarray]) -> torch.Tensor:
-        """DIS flow a -> b at the flow resolution, (B, h, w, 2)."""
+    def _flows(
+        self, a: list[np.ndarray], b: list[np.ndarray], T_ab: np.ndarray, K: np.ndarray
+    ) -> torch.Tensor:
+        """DIS flow a -> b at the flow resolution, (B, h, w, 2), guided by the known pose.
+
+        Image b is first warped by the homography of the plane ``z = flow_prior_depth`` in
+        frame a (:func:`plane_homography`), which removes the rotation and most of the
+        translation flow; DIS finds the residual and the flow is composed back through the
+        homography. ``T_ab`` (B, 4, 4) and ``K`` (B, 3, 3) are float64 numpy arrays.
+        """
         dis = self._flow_engine()
-        return torch.from_numpy(
-            np.stack([dis.calc(ia, ib, None) for ia, ib in zip(a, b, strict=True)])
-        ).to(self.device)
+        out = []
+        for k, (ia, ib) in enumerate(zip(a, b, strict=True)):
+            Hm = plane_homography(K[k], T_ab[k], self.config.flow_prior_depth)
+            h, w = ia.shape
+            warped = cv2.warpPerspective(
+                ib,
+                Hm,
+                (w, h),
+                flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
+                borderMode=cv2.BORDER_REPLICATE,
+            )
+            out.append(compose_homography_flow(dis.calc(ia, warped, None), Hm))
+        return torch.from_numpy(np.stack(out)).to(self.device)
 
     def predict_encoded(
         self,
@@ -582,12 +633,16 @@ class StereoModel(PointmapModel):
         idx = [b for b in range(B) if moving[b]]
         if idx:
             sel = torch.tensor(idx, device=dev)
-            fwd = self._flows([fi.flow_images[b] for b in idx], [fj.flow_images[b] for b in idx])
-            bwd = self._flows([fj.flow_images[b] for b in idx], [fi.flow_images[b] for b in idx])
             T_sel = T_ij[sel]
+            T_inv = torch.linalg.inv(T_sel)
             K_small = scale_intrinsics(K[sel], w / W, h / H)
+            K_np, T_np, Ti_np = (x.cpu().numpy() for x in (K_small, T_sel, T_inv))
+            fi_imgs = [fi.flow_images[b] for b in idx]
+            fj_imgs = [fj.flow_images[b] for b in idx]
+            fwd = self._flows(fi_imgs, fj_imgs, T_np, K_np)
+            bwd = self._flows(fj_imgs, fi_imgs, Ti_np, K_np)
             gi = flow_pointmap(fwd, bwd, K_small, T_sel, cfg, w / W)
-            gj = flow_pointmap(bwd, fwd, K_small, torch.linalg.inv(T_sel), cfg, w / W)
+            gj = flow_pointmap(bwd, fwd, K_small, T_inv, cfg, w / W)
             up = _upsample(
                 torch.stack(
                     (
