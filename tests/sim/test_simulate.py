@@ -110,7 +110,9 @@ def test_trajectories_visit_objects_and_noise_is_small():
     assert np.ptp(son_true[:, 2, 3]) < 1e-6 and np.all(son_true[:, 2, 0] < 0)
     for o in sim.scene.objects:
         d = np.linalg.norm(cam_true[:, :3, 3] - o.center, axis=1)
-        assert d.min() < 0.45, o.name
+        top = 0.5 * o.extents[2] / math.cos(math.radians(30))
+        assert d.min() - top < 0.4, o.name
+        assert not o.mesh.contains(cam_true[:, :3, 3]).any(), o.name
     dp = np.linalg.norm(cam_meas[:, :3, 3] - cam_true[:, :3, 3], axis=1)
     assert 1e-4 < np.median(dp) < 0.03
 

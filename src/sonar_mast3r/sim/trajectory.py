@@ -155,6 +155,7 @@ def object_centric_trajectory(
     if not objs:
         # no objects: look at the tank centre
         targets = [np.zeros(3)]
+        tops = [0.0]
     else:
         base = np.asarray(cfg.arm_base_m)
         remaining = list(objs)
@@ -164,6 +165,11 @@ def object_centric_trajectory(
             order.append(remaining.pop(k))
             cur = order[-1].center[:2]
         targets = [o.center.copy() for o in order]
+        # standoff is measured from the object's top (half its height along the tilted axis),
+        # so the closest view of a tall object (crate, block) keeps d_end to its surface
+        tops = [
+            0.5 * float(o.extents[2]) / math.cos(math.radians(cfg.off_vertical_deg)) for o in order
+        ]
     base = np.asarray(cfg.arm_base_m)
     off = math.radians(cfg.off_vertical_deg)
     T_cw = np.linalg.inv(T_wrist_cam)
@@ -171,11 +177,11 @@ def object_centric_trajectory(
     keys_T: list[np.ndarray] = []
     t = 0.0
     dt = 1.0 / _TABLE_HZ
-    for o in targets:
+    for o, top in zip(targets, tops, strict=True):
         beta0 = math.atan2(o[1] - base[1], o[0] - base[0])
         s = np.arange(round(cfg.approach_s / dt) + 1) * dt
         beta = beta0 + math.radians(cfg.orbit_deg) * np.sin(2 * np.pi * s / cfg.orbit_period_s)
-        d = cfg.d_start + (cfg.d_end - cfg.d_start) * s / cfg.approach_s
+        d = top + cfg.d_start + (cfg.d_end - cfg.d_start) * s / cfg.approach_s
         poses = _camera_poses(o, beta, d, off)
         if keys_T:  # transit from the last pose to this approach's start at transit_mps
             dist = np.linalg.norm(keys_T[-1][-1, :3, 3] - poses[0, :3, 3])
