@@ -97,3 +97,15 @@ def test_backend_rejects_bad_dtype_and_inputs(fx):
         be.encode(torch.zeros(1, 3, 40, 64))
     with pytest.raises(ValueError, match=r"\(B, 3, H, W\)"):
         be.encode(torch.zeros(3, 48, 64))
+
+
+def test_backend_different_image_sizes(shared_dir: Path, fx):
+    """Portrait view 1 and landscape view 2 (pair B): each encoded on its own grid."""
+    model = fx[0]
+    root = shared_dir / "fixtures" / "mast3r_tiny"
+    inp = load_file(root / "inputs_pairB.safetensors")
+    ref = load_file(root / "ref_pairB.safetensors")
+    pred = Mast3rBackend(model).predict(inp["view1.img"], inp["view2.img"])
+    assert pred.X_ii.shape == (1, 80, 48, 3) and pred.X_ji.shape == (1, 64, 96, 3)
+    assert rel_err(pred.X_ji, ref["asym.view2.pts3d_in_other_view"]) <= TOL
+    assert rel_err(pred.Q_i, ref["asym.view1.desc_conf"]) <= TOL

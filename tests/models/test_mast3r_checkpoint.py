@@ -196,3 +196,11 @@ def test_unreadable_files_are_checkpoint_errors(tmp_path):
     junk.write_bytes(b"this is not a checkpoint at all")
     with pytest.raises(CheckpointError):
         read_checkpoint(junk)
+
+
+def test_flat_config_dict_and_official_defaults():
+    cfg = Mast3rConfig.from_dict({"enc_embed_dim": 48, "enc_num_heads": 4, "dec_depth": 8})
+    assert cfg.enc_embed_dim == 48 and cfg.hooks == (0, 4, 6, 8)
+    assert cfg.dpt_layer_dims == (96, 192, 384, 768) and cfg.desc_dim == 24
+    with pytest.raises(ConfigError):
+        Mast3rConfig.from_dict({"enc_embed_dim": 48, "bogus": 1})
