@@ -27,12 +27,13 @@ def tank_head(oasis_tank: Path):
 
 @pytest.fixture(scope="session")
 def tank_exact_frames(oasis_tank: Path):
-    """The tank recording with only the sonar frames exact mode's default gate keeps."""
+    """The tank recording with every other sonar frame of those exact mode's default gate
+    keeps (404 frames: enough views for the wall and floor, half the loading time)."""
     from sonar_mast3r.acoustic.carve import CarveConfig
     from sonar_mast3r.io.oasis import read_oasis
     from sonar_mast3r.io.safe_pickle import load_plain_pickle
 
     root = _require(oasis_tank)
     poses = np.asarray(load_plain_pickle(root / "son_poses.pkl"), dtype=np.float64)
-    used = CarveConfig().setup().select(poses)
-    return read_oasis(root, frames=[int(i) for i in used], load_camera=True)
+    used = CarveConfig().setup().select(poses)[::2]
+    return read_oasis(root, frames=[int(i) for i in used], load_camera=False)

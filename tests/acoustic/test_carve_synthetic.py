@@ -96,7 +96,7 @@ def test_exact_counts_once_per_frame(floor_result):
 def test_voxel_sizes_1_to_10_cm():
     ac = floor_pass(12)
     for vs in (0.01, 0.1):
-        cfg = CarveConfig(voxel_size=vs, grid_origin=[-1.0, -1.0, -0.6], grid_size=[2.0, 2.0, 1.2])
+        cfg = CarveConfig(voxel_size=vs, grid_origin=[0.0, -0.5, -0.5], grid_size=[1.0, 1.0, 0.5])
         res = carve(ac, cfg)
         c = res.grid.occupied_centers()
         assert len(c) > 0

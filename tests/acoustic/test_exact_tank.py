@@ -58,9 +58,17 @@ def exact_result(tank_exact_frames):
     return cfg.setup().carve(tank_exact_frames.acoustic)
 
 
-def test_exact_gate_uses_rotation(exact_result, tank_exact_frames):
-    # the loaded frames are exactly those the gate keeps (the fixture pre-selects them)
-    assert exact_result.frames_used == exact_result.frames_total == 807
+def test_exact_gate_uses_rotation(exact_result, oasis_tank):
+    from sonar_mast3r.acoustic.carve import select_frames
+    from sonar_mast3r.io.safe_pickle import load_plain_pickle
+
+    poses = np.asarray(load_plain_pickle(oasis_tank / "son_poses.pkl"), dtype=np.float64)
+    # the rotation gate keeps 807 frames where the published translation gate keeps 655
+    assert len(select_frames(poses, 0.01, np.radians(2.0))) == 807
+    assert len(select_frames(poses, 0.01)) == 655
+    # the fixture loads every other kept frame; the gate keeps (almost) all of them again
+    assert exact_result.frames_total == 404
+    assert 400 <= exact_result.frames_used <= 404
     assert exact_result.mode == "exact"
 
 

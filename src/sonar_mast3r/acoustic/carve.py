@@ -64,9 +64,12 @@ class CarveConfig(BaseModel):
         None, gt=0, description="reference mode: image block size (default 10 = 5.025 cm)"
     )
     footprint_scale: float = Field(
-        1.0, ge=0.0, description="exact mode: image footprint of a voxel, in voxel sizes"
+        0.5,
+        ge=0.0,
+        description="exact mode: a voxel reads returns within +-scale*v/2 of its centre (range "
+        "and arc); 0.5 keeps the tank wall and floor as crisp as the published result",
     )
-    batch_frames: int = Field(64, gt=0, description="frames carved per vectorized batch")
+    batch_frames: int = Field(16, gt=0, description="frames carved per vectorized batch")
     device: str = "cpu"
 
     @property

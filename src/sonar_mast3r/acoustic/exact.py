@@ -32,7 +32,7 @@ from sonar_mast3r.acoustic.preprocess import row_thresholds
 from sonar_mast3r.io.sonar import SonarGeometry
 
 #: Upper bound on voxels evaluated in one vectorized chunk (memory vs. per-op overhead).
-CHUNK_VOXELS = 1 << 20
+CHUNK_VOXELS = 1 << 19
 
 
 def block_size_for(shape: tuple[int, int, int], voxel_size: float) -> int:
@@ -67,14 +67,16 @@ class ExactCarver:
         self.R, self.N = g.n_ranges, g.n_beams
         v = spec.voxel_size
 
-        # polar conversion (cartesian datasets): nearest cartesian pixel of each bin centre
+        # polar conversion (cartesian datasets): nearest cartesian pixel of each bin centre,
+        # gathered on the host while the frames are stacked (numpy's take is the fastest gather)
         if g.layout == "cartesian":
             h, w = g.cartesian_shape()
-            mx, my = cartesian_to_polar_maps(g, dev)
-            col, row = torch.round(mx).long(), torch.round(my).long()
+            mx, my = (m.cpu().numpy() for m in cartesian_to_polar_maps(g))
+            col, row = np.round(mx).astype(np.int64), np.round(my).astype(np.int64)
             ok = (col >= 0) & (col < w) & (row >= 0) & (row < h)
-            self._polar_idx = (row.clamp(0, h - 1) * w + col.clamp(0, w - 1)).reshape(-1)
-            self._polar_ok = ok.reshape(-1)
+            # pixels outside the fan read a zero appended after the image
+            idx = np.where(ok, row.clip(0, h - 1) * w + col.clip(0, w - 1), h * w)
+            self._polar_idx = idx.reshape(-1)
         else:
             self._polar_idx = None
 
@@ -87,12 +89,13 @@ class ExactCarver:
         self.hr, self.sb = hr, sb
         self.Nc = self.N // sb
         wb = np.floor(hb / sb + 0.5).astype(np.int64)
-        c = np.arange(self.Nc)
-        lo = np.clip(c[None, :] - wb[:, None], 0, self.Nc)
-        hi = np.clip(c[None, :] + wb[:, None] + 1, 0, self.Nc)
-        base = (np.arange(self.R) * (self.Nc + 1))[:, None]
-        self._az_lo = torch.as_tensor((base + lo).reshape(-1), device=dev)
-        self._az_hi = torch.as_tensor((base + hi).reshape(-1), device=dev)
+        # rows sharing a half-width form runs (it shrinks with range): one sliced difference of
+        # the row-wise cumulative sum per run gives "any return within +-w columns"
+        edges = np.flatnonzero(np.diff(wb)) + 1
+        starts = np.concatenate(([0], edges))
+        stops = np.concatenate((edges, [self.R]))
+        self._runs = [(int(a), int(b), int(wb[a])) for a, b in zip(starts, stops, strict=True)]
+        self._wmax = int(wb.max())
 
         # frustum
         self.r_min = float(g.min_range)
@@ -120,29 +123,42 @@ class ExactCarver:
     def lookup_images(self, images: list[np.ndarray]) -> torch.Tensor:
         """Footprint-dilated return images, bool (B, R, N / sb) (beams pooled by ``sb``)."""
         dev = self.device
-        x = torch.from_numpy(np.stack(images)).to(dev)
-        bsz = x.shape[0]
+        bsz = len(images)
         if self._polar_idx is not None:
-            polar = x.reshape(bsz, -1).index_select(1, self._polar_idx) * self._polar_ok
-            polar = polar.reshape(bsz, self.R, self.N)
+            buf = np.zeros(images[0].size + 1, dtype=images[0].dtype)
+            polar_np = np.empty((bsz, self.R * self.N), dtype=images[0].dtype)
+            for k, img in enumerate(images):  # C-speed gather per frame
+                buf[:-1] = img.reshape(-1)
+                np.take(buf, self._polar_idx, out=polar_np[k])
+            polar = torch.from_numpy(polar_np).reshape(bsz, self.R, self.N).to(dev)
         else:
-            polar = x
+            polar = torch.from_numpy(np.stack(images)).to(dev)
         thr, gate = row_thresholds(polar, self.config.preprocess)
         # thresholds are per row, so beams can be max-pooled before thresholding
-        pooled = polar.reshape(bsz, self.R, self.Nc, self.sb).amax(-1) if self.sb > 1 else polar
+        pooled = polar
+        step = 1
+        while step < self.sb:
+            pooled = torch.maximum(pooled[..., 0::2], pooled[..., 1::2])
+            step *= 2
         if pooled.dtype == torch.uint8:
-            t8 = torch.ceil(thr).clamp(0, 256)
-            gate = gate & (t8 < 256)
-            ret = pooled >= t8.clamp_max(255).to(torch.uint8)[:, :, None]
+            # value >= thr  <=>  value > ceil(thr) - 1; rows gated out get 255 (never exceeded)
+            t8 = torch.ceil(thr).clamp(1, 256) - 1
+            t8 = torch.where(gate, t8, 255.0).to(torch.uint8)
+            ret = pooled > t8[:, :, None]
         else:
-            ret = pooled >= thr[:, :, None]
-        ret &= gate[:, :, None]
+            ret = (pooled >= thr[:, :, None]) & gate[:, :, None]
         ret = _dilate_rows(ret, self.hr)
-        cs = torch.zeros((bsz, self.R, self.Nc + 1), dtype=torch.int16, device=dev)
-        torch.cumsum(ret, 2, dtype=torch.int16, out=cs[:, :, 1:])
-        flat = cs.reshape(bsz, -1)
-        cnt = flat.index_select(1, self._az_hi) - flat.index_select(1, self._az_lo)
-        return (cnt > 0).reshape(bsz, self.R, self.Nc)
+        # azimuth dilation: cumulative sums padded so that any window is a plain slice
+        wm, nc = self._wmax, self.Nc
+        cs = torch.zeros((bsz, self.R, nc + 2 * wm + 1), dtype=torch.int16, device=dev)
+        torch.cumsum(ret, 2, dtype=torch.int16, out=cs[:, :, wm + 1 : wm + 1 + nc])
+        cs[:, :, wm + 1 + nc :] = cs[:, :, wm + nc : wm + 1 + nc]
+        out = torch.empty((bsz, self.R, nc), dtype=torch.bool, device=dev)
+        for a, b, w in self._runs:
+            hi = cs[:, a:b, wm + 1 + w : wm + 1 + w + nc]
+            lo = cs[:, a:b, wm - w : wm - w + nc]
+            torch.gt(hi, lo, out=out[:, a:b])
+        return out
 
     def _keep_blocks(self, Rw: torch.Tensor, tw: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """(frame, block) pairs whose block may intersect the frustum (conservative)."""
@@ -173,14 +189,16 @@ class ExactCarver:
         nblocks = int(np.prod(self.nb))
         obs = torch.zeros((nblocks, k**3), dtype=torch.int32, device=dev)
         occ = torch.zeros((nblocks, k**3), dtype=torch.int32, device=dev)
-        ar = self._ar
+        obs8 = torch.zeros((nblocks, k**3), dtype=torch.uint8, device=dev)
+        occ8 = torch.zeros((nblocks, k**3), dtype=torch.uint8, device=dev)
+        batch = min(self.config.batch_frames, 255)
         tan_fov = math.tan(min(self.half_fov, math.pi / 2 - 1e-9))
         wide = self.half_fov >= math.pi / 2
         tan2_ap = math.tan(self.half_ap) ** 2
         rmin2, rmax2 = self.r_min**2, self.r_max**2
         R_, N_ = self.R, self.Nc
         inv_dcol = self.inv_dtheta / self.sb
-        for sl in batches(len(images), self.config.batch_frames, progress, "exact carving"):
+        for sl in batches(len(images), batch, progress, "exact carving"):
             table = self.lookup_images(images[sl]).reshape(-1)
             T = torch.as_tensor(poses[sl], device=dev)
             Rw, tw = T[:, :3, :3], T[:, :3, 3]
@@ -191,32 +209,84 @@ class ExactCarver:
             s0 = torch.einsum("nk,nkj->nj", self._block_first[blk] - tw[fr], Rw[fr]).float()
             ax = Rw[fr].float()  # row i = sonar coords of a unit step along world axis i
             per_chunk = max(1, CHUNK_VOXELS // k**3)
+            obs8.zero_()
+            occ8.zero_()
+            guard = table.numel()
+            table = torch.cat((table, table.new_zeros(1)))  # index ``guard`` reads False
+            fbase = (fr * (R_ * N_)).to(torch.float32)
             for c0 in range(0, fr.numel(), per_chunk):
                 c1 = min(c0 + per_chunk, fr.numel())
-                f_c, b_c = fr[c0:c1], blk[c0:c1]
-                s0c, axc = s0[c0:c1], ax[c0:c1]
-                comp = []
-                for j in range(3):  # s_j = s0_j + a*e_aj + b*e_bj + c*e_cj (broadcast)
-                    sj = (s0c[:, j, None] + ar * axc[:, 0, j, None])[:, :, None, None]
-                    sj = sj + (ar * axc[:, 1, j, None])[:, None, :, None]
-                    sj = sj + (ar * axc[:, 2, j, None])[:, None, None, :]
-                    comp.append(sj.reshape(c1 - c0, -1))
-                sx, sy, sz = comp
-                h2 = sx * sx + sy * sy
-                r2 = h2 + sz * sz
-                inside = (r2 >= rmin2) & (r2 < rmax2) & (sz * sz <= tan2_ap * h2)
-                if wide:
-                    inside &= torch.atan2(sy, sx).abs() <= self.half_fov
-                else:
-                    inside &= sy.abs() <= tan_fov * sx
-                p = (torch.sqrt(r2) * self.inv_dr).to(torch.int64).clamp_(0, R_ - 1)
-                bb = ((torch.atan2(sy, sx) + self.half_fov) * inv_dcol).to(torch.int64)
-                bb = bb.clamp_(0, N_ - 1)
-                idx = (f_c[:, None] * R_ + p) * N_ + bb
-                hit = table[idx] & inside
-                obs.index_add_(0, b_c, inside.to(torch.int32))
-                occ.index_add_(0, b_c, hit.to(torch.int32))
+                inside, hit = self._chunk(
+                    s0[c0:c1],
+                    ax[c0:c1],
+                    fbase[c0:c1],
+                    table,
+                    guard,
+                    tan_fov,
+                    wide,
+                    tan2_ap,
+                    rmin2,
+                    rmax2,
+                    R_,
+                    N_,
+                    inv_dcol,
+                )
+                obs8.index_add_(0, blk[c0:c1], inside)
+                occ8.index_add_(0, blk[c0:c1], hit)
+            obs += obs8  # per-batch uint8 counts (a batch has < 256 frames)
+            occ += occ8
         return self._unblock(obs), self._unblock(occ)
+
+    def _chunk(
+        self,
+        s0c,
+        axc,
+        fbase,
+        table,
+        guard,
+        tan_fov,
+        wide,
+        tan2_ap,
+        rmin2,
+        rmax2,
+        n_rows,
+        n_cols,
+        inv_dcol,
+    ):
+        """Frustum test and lookup for the voxels of K kept blocks: uint8 (K, k^3) inside and
+        hit flags. In-place float32 arithmetic keeps the number of temporaries small."""
+        ar = self._ar
+        K, k = s0c.shape[0], self.k
+        comp = []
+        for j in range(3):  # s_j = s0_j + a*e_aj + b*e_bj + c*e_cj (broadcast)
+            sj = (s0c[:, j, None] + ar * axc[:, 0, j, None])[:, :, None, None]
+            sj = sj + (ar * axc[:, 1, j, None])[:, None, :, None]
+            sj = sj + (ar * axc[:, 2, j, None])[:, None, None, :]
+            comp.append(sj.reshape(K, k**3))
+        sx, sy, sz = comp
+        h2 = sx * sx
+        h2.addcmul_(sy, sy)
+        r2 = torch.addcmul(h2, sz, sz)
+        t1 = torch.empty_like(sx)
+        inside = r2 < rmax2
+        inside &= r2 >= rmin2
+        if wide:
+            torch.atan2(sy, sx, out=t1)
+            inside &= t1.abs_() <= self.half_fov
+        else:
+            torch.abs(sy, out=t1)
+            inside &= t1 <= sx * tan_fov
+        torch.mul(sz, sz, out=t1)
+        h2.mul_(tan2_ap)
+        inside &= t1 <= h2
+        # table index (float32 is exact below 2^24): (frame * R + row) * N + column
+        r2.sqrt_().mul_(self.inv_dr).floor_().clamp_(max=n_rows - 1)
+        torch.atan2(sy, sx, out=t1)
+        t1.add_(self.half_fov).mul_(inv_dcol).floor_().clamp_(0, n_cols - 1)
+        r2.mul_(n_cols).add_(t1).add_(fbase[:, None])
+        idx = torch.where(inside, r2, float(guard)).to(torch.int32)
+        hit = table.index_select(0, idx.reshape(-1)).reshape(K, -1)  # guard reads False
+        return inside.view(torch.uint8), hit.view(torch.uint8)
 
     def _unblock(self, counts: torch.Tensor) -> torch.Tensor:
         """Blocked (n_blocks, k^3) counts -> dense (X, Y, Z)."""

@@ -103,7 +103,7 @@ def row_thresholds(
     x = polar.float()
     e = min(cfg.empty_ranges, n_rows)
     row_sum = x.sum(2)
-    row_sq = torch.einsum("brn,brn->br", x, x)
+    row_sq = torch.linalg.vector_norm(x, dim=2).square()
     row_max = polar.amax(2).float()
     bg_mean = row_sum[:, :e].sum(1) / (e * n_beams)
     bg_var = (row_sq[:, :e].sum(1) / (e * n_beams) - bg_mean**2).clamp_min(0.0)

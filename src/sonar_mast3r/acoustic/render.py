@@ -64,8 +64,12 @@ class DepthRenderer:
         self.voxel = float(grid.voxel_size)
         self.shape = tuple(int(s) for s in grid.shape)
         self.origin = torch.as_tensor(np.asarray(grid.origin, dtype=np.float64), device=dev)
-        self._skip = torch.as_tensor(skip_table(grid.occupied).reshape(-1), device=dev)
-        self._rays = camera.rays(dev, torch.float64).reshape(-1, 3)  # (HW, 3) unit
+        table = skip_table(grid.occupied)
+        self._skip = torch.as_tensor(table.reshape(-1), device=dev)
+        # one free voxel (skip 1) around the grid so clamped sample indices need no test
+        padded = np.pad(table, 1, constant_values=1).astype(np.float32)
+        self._skip_padded = torch.as_tensor(padded.reshape(-1), device=dev)
+        self._rays = camera.rays(dev, torch.float64).reshape(-1, 3).float()  # (HW, 3) unit
         self.any_occupied = bool(np.asarray(grid.occupied).any())
 
     @torch.no_grad()
@@ -94,8 +98,8 @@ class DepthRenderer:
         n = H * W
         out = torch.full((P * n,), float("nan"), dtype=torch.float64, device=dev)
         if self.any_occupied:
-            d_world = torch.einsum("pij,nj->pni", T[:, :3, :3], self._rays).reshape(-1, 3)
-            o_world = T[:, None, :3, 3].expand(P, n, 3).reshape(-1, 3)
+            d_world = torch.einsum("pij,nj->pni", T[:, :3, :3].float(), self._rays).reshape(-1, 3)
+            o_world = T[:, None, :3, 3].float().expand(P, n, 3).reshape(-1, 3)
             t_hit, hit_vox = self._march(o_world, d_world, max_range)
             if subvoxel:
                 t_hit = self._refine(o_world, d_world, t_hit, hit_vox)
@@ -106,51 +110,59 @@ class DepthRenderer:
         return depth[0] if single else depth
 
     def _march(self, o: torch.Tensor, d: torch.Tensor, max_range: float | None):
-        """First occupied sample ``t_k = k v`` of each ray; NaN and -1 where none."""
+        """First occupied sample ``t_k = k v`` of each ray; NaN and -1 where none.
+
+        Works in voxel units: sample k of a ray is at grid coordinate ``q0 + k d``.
+        """
         dev = self.device
         v = self.voxel
-        dims = torch.as_tensor(self.shape, device=dev, dtype=torch.float64)
-        lo = self.origin
-        hi = self.origin + dims * v
-        # slab test against the grid box -> sample range [k0, k1]
-        with torch.no_grad():
-            inv = 1.0 / torch.where(d.abs() < 1e-12, torch.full_like(d, 1e-12), d)
-            t0 = (lo - o) * inv
-            t1 = (hi - o) * inv
-            t_in = torch.minimum(t0, t1).amax(1).clamp_min(0.0)
-            t_out = torch.maximum(t0, t1).amin(1)
+        X, Y, Z = self.shape
+        dims = torch.as_tensor(self.shape, device=dev, dtype=torch.float32)
+        q0 = (o - self.origin.float()) / v
+        # slab test against the grid box [0, dims] -> sample range [k, k_end]
+        inv = 1.0 / torch.where(d.abs() < 1e-12, torch.full_like(d, 1e-12), d)
+        a = -q0 * inv
+        b = (dims - q0) * inv
+        k = torch.ceil(torch.minimum(a, b).amax(1).clamp_min(0.0)).clamp_min(1.0)
+        k_end = torch.floor(torch.maximum(a, b).amin(1))
         if max_range is not None:
-            t_out = t_out.clamp_max(float(max_range))
-        k = torch.ceil(t_in / v).clamp_min(1.0)
-        k_end = torch.floor(t_out / v)
+            k_end = k_end.clamp_max(math.floor(float(max_range) / v))
         n = o.shape[0]
         t_hit = torch.full((n,), float("nan"), dtype=torch.float64, device=dev)
         vox_hit = torch.full((n,), -1, dtype=torch.int64, device=dev)
         active = (k <= k_end).nonzero(as_tuple=True)[0]
-        k, k_end = k[active], k_end[active]
-        oa, da = o[active], d[active]
-        X, Y, Z = self.shape
-        skip = self._skip
+        qa, da, k, k_end = q0[active], d[active], k[active], k_end[active]
+        hi = torch.as_tensor([X, Y, Z], device=dev, dtype=torch.float32)
+        strides = torch.as_tensor([(Y + 2) * (Z + 2), Z + 2, 1], device=dev, dtype=torch.float32)
+        offset = float(strides.sum())  # the padded table starts one voxel before the grid
+        skip = self._skip_padded
+        # Rays that finish keep iterating harmlessly (a hit has skip 0, so its k stays put)
+        # until at least half of the batch is done; then the batch is compacted.
         while active.numel():
-            p = torch.addcmul(oa, da, (k * v)[:, None])
-            ijk = torch.floor((p - lo) / v).to(torch.int64)
-            inside = ((ijk >= 0) & (ijk < dims.to(torch.int64))).all(1)
-            ijk = ijk.clamp_min(0)
-            flat = (ijk[:, 0].clamp_max(X - 1) * Y + ijk[:, 1].clamp_max(Y - 1)) * Z + ijk[
-                :, 2
-            ].clamp_max(Z - 1)
-            s = torch.where(inside, skip[flat].to(torch.int64), 1)
-            hit = s == 0
-            if hit.any():
-                idx = active[hit]
-                t_hit[idx] = k[hit] * v
-                vox_hit[idx] = flat[hit]
-            k = k + s
-            keep = (~hit) & (k <= k_end)
-            if not keep.all():
-                sel = keep.nonzero(as_tuple=True)[0]
-                active, k, k_end, oa, da = active[sel], k[sel], k_end[sel], oa[sel], da[sel]
+            q = torch.addcmul(qa, da, k[:, None]).floor_()
+            q = torch.maximum(torch.minimum(q, hi), torch.full_like(hi, -1.0))
+            flat = (torch.mv(q, strides) + offset).to(torch.int64)
+            s = skip.index_select(0, flat)
+            hit = (s == 0) & (k <= k_end)
+            k += s
+            done = hit | (k > k_end)
+            n_done = int(done.sum())
+            if 2 * n_done >= done.numel() or n_done == done.numel():
+                idx = done.nonzero(as_tuple=True)[0]
+                h = idx[hit[idx]]
+                t_hit[active[h]] = (k[h] * v).double()
+                vox_hit[active[h]] = self._unpad(flat[h])
+                keep = (~done).nonzero(as_tuple=True)[0]
+                active, qa, da, k, k_end = active[keep], qa[keep], da[keep], k[keep], k_end[keep]
         return t_hit, vox_hit
+
+    def _unpad(self, flat_padded: torch.Tensor) -> torch.Tensor:
+        """Flat index in the padded skip table -> flat index in the grid."""
+        _, Y, Z = self.shape
+        i = flat_padded // ((Y + 2) * (Z + 2)) - 1
+        j = (flat_padded // (Z + 2)) % (Y + 2) - 1
+        c = flat_padded % (Z + 2) - 1
+        return (i * Y + j) * Z + c
 
     def _refine(self, o, d, t_hit, vox_hit):
         """Sub-voxel depth: the first point of ``(t_k - v, t_k]`` inside an occupied voxel.

@@ -123,10 +123,11 @@ def render_depth_cmd(
     from sonar_mast3r.errors import DatasetError
     from sonar_mast3r.io.atomic import write_json
     from sonar_mast3r.io.grid import OccupancyGrid
-    from sonar_mast3r.io.loader import load_dataset
+    from sonar_mast3r.io.loader import detect_layout, load_dataset
 
     grid = OccupancyGrid.load(acoustic_dir)
-    ds = load_dataset(dataset, progress=True)
+    kwargs = {"max_frames": 1} if detect_layout(dataset) == "oasis" else {}  # sonar not needed
+    ds = load_dataset(dataset, progress=True, **kwargs)
     if ds.optical is None or not ds.optical.frames:
         raise DatasetError(dataset, "the dataset has no optical pass (camera frames) to render")
     cam = ds.optical.camera
