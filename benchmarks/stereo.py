@@ -114,7 +114,13 @@ def simulate_presets(root: Path, frames: int, objects: tuple[str, ...]) -> dict[
         "default",
         camera_frames=frames,
         sonar_frames=0,
-        **{"trajectory.object_centric.objects": list(objects)},
+        **{
+            "trajectory.object_centric.objects": list(objects),
+            # Few frames stretch the trajectory in time, and the 60 ms logging latency with it
+            # (metres of pose error); without it, "meas" poses carry the arm-encoder noise only.
+            "timing.cam_latency_s": 0.0,
+            "timing.cam_jitter_s": 0.0,
+        },
     )
     simulate_turbidity_sweep(
         cfg, list(PRESET_NTU), out=root, overwrite=True, progress=True, contact_sheet=True

@@ -536,6 +536,14 @@ class StereoModel(PointmapModel):
         self.config = config or StereoConfig()
         self.desc_dim = self.config.desc_dim
         self._dis = None
+        self._ray_cache: tuple[tuple, torch.Tensor] | None = None
+
+    def _rays(self, K: torch.Tensor, H: int, W: int) -> torch.Tensor:
+        """Full-resolution unit pixel rays (B, H, W, 3), cached for the last (K, H, W)."""
+        key = (H, W, tuple(K.flatten().tolist()))
+        if self._ray_cache is None or self._ray_cache[0] != key:
+            self._ray_cache = (key, pixel_rays(K.to(torch.float32), H, W).contiguous())
+        return self._ray_cache[1]
 
     def _flow_engine(self):
         # One DIS instance per model: reusing it avoids rebuilding its buffers for every pair.
@@ -657,14 +665,13 @@ class StereoModel(PointmapModel):
                 W,
             )
             depth_i[sel], depth_j[sel], w_i[sel], w_j[sel] = up.unbind(1)
-        u, v = _grid(B, H, W, w_i)
-        r = _ray_planes(K.to(torch.float32), u, v)
-        X_ii = torch.stack([c * depth_i for c in r], -1)
+        rays = self._rays(K, H, W)  # (B, H, W, 3)
+        X_ii = rays * depth_i.unsqueeze(-1)
         # Points of image j, triangulated in frame j, expressed in frame i: R X_jj + t.
         R = T_ij[:, :3, :3].to(torch.float32)
         t = T_ij[:, :3, 3].to(torch.float32)
-        X_ji = _rotate(R, tuple(c * depth_j for c in r))  # type: ignore[arg-type]
-        X_ji = torch.stack([X_ji[k] + _bview(t[:, k]) for k in range(3)], -1)
+        X_jj = (rays * depth_j.unsqueeze(-1)).view(B, H * W, 3)
+        X_ji = torch.baddbmm(t.unsqueeze(1), X_jj, R.transpose(1, 2)).view(B, H, W, 3)
         return PairPrediction(
             X_ii=X_ii,
             X_ji=X_ji,
