@@ -155,6 +155,10 @@ def demo(
     ntu: float = typer.Option(2.61, help="Turbidity of the simulated water (preset C)."),
     seed: int = typer.Option(0, help="Simulator seed."),
     device: str = typer.Option("auto", help="cpu, cuda or auto."),
+    reuse_dataset: bool = typer.Option(
+        False, "--reuse-dataset", help="Load OUT/dataset if it exists instead of simulating."
+    ),
+    rrd: bool = typer.Option(True, "--rrd/--no-rrd", help="Record run/recording.rrd (rerun)."),
 ) -> None:
     """The whole job on an embedded default: simulate a small tank scene, carve the acoustic
     grid, run the fusion (classical stereo backend unless a MASt3R checkpoint is configured),
@@ -166,6 +170,14 @@ def demo(
     if backend not in ("auto", "stereo", "mast3r"):
         raise ConfigError(f"--backend must be auto, stereo or mast3r, not {backend!r}")
     run_demo(
-        DemoConfig(backend=backend, checkpoint=checkpoint, ntu=ntu, seed=seed, device=device),
+        DemoConfig(
+            backend=backend,
+            checkpoint=checkpoint,
+            ntu=ntu,
+            seed=seed,
+            device=device,
+            reuse_dataset=reuse_dataset,
+            rrd=rrd,
+        ),
         out,
     )

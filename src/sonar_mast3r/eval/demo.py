@@ -39,13 +39,30 @@ class DemoConfig(BaseModel):
     sim_preset: str = "tiny"
     fusion_preset: str = "fusion_realtime_cpu"
     rrd: bool = Field(True, description="record the run for the rerun viewer (recording.rrd)")
+    reuse_dataset: bool = Field(
+        False, description="load OUT/dataset when it exists instead of simulating again"
+    )
+
+
+#: Acoustic grid of the simulated tank: the workspace ROI of spec-simulator §7.2 (where the
+#: objects and the camera's view are), as an OASIS folder publishes its grid. The default grid
+#: (the sonar's whole reach) also carves the wall, the space behind it and the water next to the
+#: sonar, whose spurious voxels would shorten the acoustic depth the fusion scales with.
+SIM_GRID_ORIGIN = (-0.45, -0.7, -0.1)
+SIM_GRID_SIZE = (1.3, 1.4, 0.7)
 
 
 def carve_config(device) -> object:
-    """The packaged acoustic preset (OASIS exact mode, the paper's 5 cm voxels)."""
+    """The packaged acoustic preset (OASIS exact mode, the paper's 5 cm voxels) on the
+    simulated tank's workspace grid."""
     from sonar_mast3r.acoustic.carve import CarveConfig
 
-    return CarveConfig.preset("acoustic", device=str(device))
+    return CarveConfig.preset(
+        "acoustic",
+        device=str(device),
+        grid_origin=list(SIM_GRID_ORIGIN),
+        grid_size=list(SIM_GRID_SIZE),
+    )
 
 
 def sim_config(cfg: DemoConfig, ntu: float | None = None, preset: str | None = None):
@@ -160,7 +177,12 @@ def run_demo(cfg: DemoConfig, out: str | Path) -> dict:
 
     console.rule("[bold]1/4 simulating the tank")
     t = time.perf_counter()
-    ds = simulate(sim_config(cfg), out / "dataset", overwrite=True, progress=True)
+    if cfg.reuse_dataset and (out / "dataset" / "meta.json").is_file():
+        from sonar_mast3r.io import load_dataset
+
+        ds = load_dataset(out / "dataset")
+    else:
+        ds = simulate(sim_config(cfg), out / "dataset", overwrite=True, progress=True)
     times["simulate"] = time.perf_counter() - t
     console.print(
         f"{len(ds.acoustic.frames)} sonar pings, {len(ds.optical.frames)} camera frames, "
