@@ -40,3 +40,23 @@ def test_native_round_trip(sim_dataset):
     np.testing.assert_allclose(
         back.ground_truth.camera_poses, sim_dataset.ground_truth.camera_poses
     )
+
+
+def test_depth_and_true_pose_agree_with_the_written_mesh(sim_dataset):
+    """Re-cast the written GT scene mesh from the written true poses along the written
+    camera's rays: the stored depth must come back (conventions survive the round trip)."""
+    import trimesh
+
+    from sonar_mast3r.sim.raycast import RayCaster
+
+    ds = sim_dataset
+    mesh = trimesh.load(ds.ground_truth.scene_mesh_path, process=False)
+    caster = RayCaster([mesh])
+    rays = ds.optical.camera.rays().numpy().reshape(-1, 3)
+    for k in (0, 15, 29):
+        T = ds.ground_truth.camera_poses[k]
+        d = ds.optical.frames[k].depth.reshape(-1)
+        t = caster.cast(T[:3, 3], rays @ T[:3, :3].T).t
+        ok = np.isfinite(d)
+        assert ok.mean() > 0.9
+        assert np.percentile(np.abs(t[ok] - d[ok]), 99) < 1e-3
