@@ -185,5 +185,4 @@ ground_truth:
   - 0.7
   - 0.6
   camera_depth: true
-device: cpu
 workers: 2

@@ -150,13 +150,11 @@ class CameraRenderer:
         caster: RayCaster,
         cfg: SimConfig,
         camera: FisheyeCamera | None = None,
-        device: str | torch.device = "cpu",
     ) -> None:
         self.scene = scene
         self.caster = caster
         self.cfg = cfg
         self.camera = camera if camera is not None else make_camera(cfg)
-        self.device = torch.device(device)
         rays = self.camera.rays(dtype=torch.float64)
         self.rays = rays.numpy().astype(np.float32)  # (H, W, 3)
         self.cos_axis = np.clip(self.rays[..., 2], 0.0, 1.0)

@@ -272,7 +272,6 @@ class SimConfig(_Model):
     trajectory: TrajectoryConfig = TrajectoryConfig()
     scene: SceneConfig = SceneConfig()
     ground_truth: GroundTruthConfig = GroundTruthConfig()
-    device: str = "cpu"
     workers: int = Field(2, ge=1, le=64, description="threads rendering frames in parallel")
 
     @field_validator("name")

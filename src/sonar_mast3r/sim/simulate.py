@@ -102,7 +102,7 @@ class Simulator:
     def camera_renderer(self):
         from sonar_mast3r.sim.camera import CameraRenderer
 
-        return CameraRenderer(self.scene, self.caster, self.config, device=self.config.device)
+        return CameraRenderer(self.scene, self.caster, self.config)
 
     @functools.cached_property
     def sonar_renderer(self):
@@ -282,7 +282,8 @@ class Simulator:
             "preset": preset,
             "iop": iop.to_dict(),
             "sim": {
-                "config": c.model_dump(mode="json"),
+                # the config that reproduces this dataset alone (its own turbidity)
+                "config": c.with_updates(**{"water.ntu": float(ntu)}).model_dump(mode="json"),
                 "T_wrist_sonar_true": ex["sonar_true"].tolist(),
                 "T_wrist_camera_true": ex["camera_true"].tolist(),
                 "sonar_t_true": self.sonar_poses[0].tolist(),
