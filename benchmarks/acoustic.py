@@ -51,7 +51,9 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--data", type=Path, default=DEFAULT_DATA)
     ap.add_argument("--max-frames", type=int, default=None, help="frames per run (default all)")
-    ap.add_argument("--quick", action="store_true", help="fewer frames for the slow settings")
+    ap.add_argument(
+        "--quick", action="store_true", help="at most 200 frames per setting (40 / 10 at 1 cm)"
+    )
     args = ap.parse_args()
 
     t0 = time.perf_counter()
@@ -74,8 +76,8 @@ def main() -> None:
                     slow = voxel < 0.03 and (device == "cpu" or mode == "reference")
                     if slow:
                         limit = min(limit or 10**9, 40 if args.quick else 150)
-                    if args.quick and mode == "reference" and voxel < 0.03:
-                        limit = min(limit, 10)
+                    if args.quick:
+                        limit = min(limit or 10**9, 10 if mode == "reference" and slow else 200)
                     fps, cpu_fps, n, res = carve_once(ds, mode, voxel, device, limit)
                     if mode == "exact" and voxel == 0.05 and grid5 is None and limit is None:
                         grid5 = res.grid
