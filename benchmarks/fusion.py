@@ -46,7 +46,7 @@ from sonar_mast3r.fusion.pipeline import STAGES, GridDepth  # noqa: E402
 from sonar_mast3r.runtime import resolve_device  # noqa: E402
 
 
-def make_backend(name: str, dev: torch.device, ds, cfg):
+def make_backend(name: str, dev: torch.device, ds, cfg, checkpoint: str | None = None):
     if name == "stereo":
         from sonar_mast3r.models.stereo import StereoConfig
 
@@ -58,6 +58,9 @@ def make_backend(name: str, dev: torch.device, ds, cfg):
         return model
     if name == "mast3r":
         from sonar_mast3r.models.mast3r import Mast3rBackend
+
+        if checkpoint:
+            return Mast3rBackend.from_checkpoint(checkpoint, device=dev)
 
         spec = importlib.util.spec_from_file_location(
             "bench_mast3r", REPO / "benchmarks" / "mast3r.py"
@@ -73,7 +76,7 @@ def bench_pipeline(args, dev) -> None:
     ds = synthetic_dataset(
         args.frames, width=640, height=480, path_length=0.04 * args.frames, seed=1
     )
-    model = make_backend(args.backend, dev, ds, cfg)
+    model = make_backend(args.backend, dev, ds, cfg, args.checkpoint)
     depth = GridDepth(analytic_grid(voxel=0.02), device=dev)
     pipe = cfg.setup(model, depth, ds.optical.camera, device=str(dev))
     pipe.step(ds.optical.frames[0])  # warm-up (first keyframe)
@@ -191,18 +194,16 @@ def bench_graph(args, dev, cfg) -> None:
 
 
 CALIBRATION_GRID = [
-    {},
-    {"thresholds": {"tau_c": 1.0}},
+    {"thresholds": {"tau_c": 1.1}},
+    {"thresholds": {"tau_c": 1.3}},
+    {"thresholds": {"tau_c": 1.5}},
     {"thresholds": {"tau_c": 2.0}},
-    {"thresholds": {"tau_c": 3.0}},
-    {"thresholds": {"tau_q": 1.5}},
-    {"thresholds": {"tau_q": 3.0}},
-    {"thresholds": {"tau_q": 5.0}},
-    {"thresholds": {"tau_f": 0.05}},
-    {"thresholds": {"tau_f": 0.2}},
-    {"thresholds": {"tau_i": 3.0}},
-    {"keyframes": {"export_conf": 3.0}},
+    {"thresholds": {"tau_c": 1.3, "tau_q": 1.0}},
+    {"thresholds": {"tau_c": 1.3, "tau_q": 4.0}},
+    {"thresholds": {"tau_c": 1.3, "tau_f": 0.05}},
+    {"thresholds": {"tau_c": 1.3, "tau_f": 0.2}},
 ]
+"""One-at-a-time sweep around the base (``--config`` + ``--calib-base``)."""
 
 
 def map_errors(pipe, ds) -> np.ndarray:
@@ -226,19 +227,35 @@ def map_errors(pipe, ds) -> np.ndarray:
 
 
 def calibrate(args, dev) -> None:
-    """Sweep the thresholds one at a time on simulated datasets with the stereo backend."""
+    """Sweep the thresholds one at a time on simulated datasets (stereo or MASt3R backend)."""
+    import json
     import tempfile
 
     from sonar_mast3r.acoustic.carve import CarveConfig, carve
     from sonar_mast3r.fusion.config import FusionConfig, _merge, _read_yaml, preset_path
+    from sonar_mast3r.io import load_dataset
     from sonar_mast3r.models.stereo import StereoConfig
     from sonar_mast3r.sim import load_config, preset_ntu, simulate
 
     W, H = (int(v) for v in args.calib_res.split("x"))
     base = _merge(_read_yaml(preset_path(args.config)), {"rectify": {"width": W, "height": H}})
-    tmp = Path(tempfile.mkdtemp(prefix="fusion_calib_"))
+    base = _merge(base, json.loads(args.calib_base))
+    tmp = (
+        Path(args.calib_data) if args.calib_data else Path(tempfile.mkdtemp(prefix="fusion_calib_"))
+    )
     sets = []
     for preset in args.calib_presets.split(","):
+        if (tmp / preset / "meta.json").is_file():  # reuse a simulated dataset
+            ds = load_dataset(tmp / preset)
+            ds.optical.frames = ds.optical.frames[: args.frames]
+            grid = (
+                ds.ground_truth.occupancy
+                if args.calib_grid == "gt"
+                else carve(ds.acoustic, CarveConfig(device=str(dev))).grid
+            )
+            sets.append((preset, ds, grid))
+            print(f"calibration data: {tmp / preset} (reused)", flush=True)
+            continue
         cfg = load_config(
             "tiny",
             **{
@@ -255,7 +272,12 @@ def calibrate(args, dev) -> None:
         )
         t = time.perf_counter()
         ds = simulate(cfg, tmp / preset)
-        grid = carve(ds.acoustic, CarveConfig(device=str(dev))).grid
+        ds = load_dataset(tmp / preset)
+        grid = (
+            ds.ground_truth.occupancy
+            if args.calib_grid == "gt"
+            else carve(ds.acoustic, CarveConfig(device=str(dev))).grid
+        )
         print(
             f"calibration data: preset {preset} ({preset_ntu(preset)} NTU), "
             f"{len(ds.optical.frames)} frames, carved {grid.shape} "
@@ -266,7 +288,12 @@ def calibrate(args, dev) -> None:
         f"{'override':42s} "
         + " ".join(f"{p + ': prec@2cm good kf rec comp':>34s}" for p, _, _ in sets)
     )
-    model = StereoConfig().setup(device=dev)
+    if args.backend == "mast3r":
+        if not args.checkpoint:
+            raise SystemExit("--calibrate --backend mast3r needs --checkpoint (real weights)")
+        model = make_backend("mast3r", dev, None, None, args.checkpoint)
+    else:
+        model = StereoConfig().setup(device=dev)
     for over in CALIBRATION_GRID:
         cfg = FusionConfig.model_validate(_merge(base, over))
         cells = []
@@ -291,7 +318,8 @@ def calibrate(args, dev) -> None:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--backend", default="stereo", choices=("stereo", "mast3r", "double"))
-    ap.add_argument("--config", default="fusion_realtime_cpu")
+    ap.add_argument("--config", default="fusion_stereo")
+    ap.add_argument("--checkpoint", default=None, help="MASt3R weights (else random weights)")
     ap.add_argument("--frames", type=int, default=30)
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--device", default="cpu")
@@ -301,6 +329,19 @@ def main() -> None:
     ap.add_argument("--calibrate", action="store_true", help="threshold sweep on simulated data")
     ap.add_argument("--calib-res", default="256x192", help="network image size for --calibrate")
     ap.add_argument("--calib-presets", default="A,F", help="turbidity presets for --calibrate")
+    ap.add_argument("--calib-data", default=None, help="folder of simulated datasets to reuse")
+    ap.add_argument(
+        "--calib-grid",
+        default="gt",
+        choices=("gt", "carve"),
+        help="acoustic map for --calibrate: the simulator's 1 cm occupancy (isolates the optical "
+        "thresholds from the acoustic depth bias) or the 5 cm grid carved from the sonar pass",
+    )
+    ap.add_argument(
+        "--calib-base",
+        default='{"thresholds": {"tau_i": 3.0}}',
+        help="JSON overrides of the base config (stereo confidences: tau_i = 3)",
+    )
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
     dev = resolve_device(args.device)

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+import torch
 
 from sonar_mast3r.errors import ConfigError
 from sonar_mast3r.fusion.config import FusionConfig, load_fusion_config
@@ -104,3 +105,14 @@ def test_config_presets_and_validation(tmp_path) -> None:
     c = load_fusion_config(child)
     assert c.seed == 3 and c.thresholds.tau_q == 2.5
     assert isinstance(small_config(), FusionConfig)
+
+
+def test_strided_acoustic_camera_sees_the_strided_pixels() -> None:
+    pipe, ds = build(
+        synthetic_dataset(3, path_length=0.1), small_config(scale={"acoustic_stride": 4})
+    )
+    full = pipe.camera.rays()
+    sub = pipe.acoustic_camera.rays()
+    assert torch.allclose(sub, full[2::4, 2::4], atol=1e-6)
+    res = run_offline(pipe, ds.optical.frames)
+    assert res[0].mode == "keyframe" and abs(res[1].s_m * pipe._last_s_m) > 0

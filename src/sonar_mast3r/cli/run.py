@@ -82,7 +82,8 @@ def execute(
     from sonar_mast3r.runtime import resolve_device
 
     dev = str(resolve_device(device))
-    cfg = load_fusion_config(config)
+    # Confidence scales differ per backend, so does the calibrated preset (docs/fusion.md).
+    cfg = load_fusion_config(config or ("fusion_stereo" if backend == "stereo" else "fusion"))
     ds = load_dataset(dataset)
     if ds.optical is None or not ds.optical.frames:
         raise DatasetError(dataset, "no camera frames (optical pass) to fuse")

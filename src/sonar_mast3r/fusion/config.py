@@ -65,6 +65,9 @@ class ScaleConfig(_Cfg):
         (0.5, 2.0), description="an s_p outside this range is rejected (set to 1)"
     )
     max_range: float | None = Field(None, gt=0, description="acoustic render max ray length")
+    acoustic_stride: int = Field(
+        1, ge=1, description="render D_A (and fit s_m) on every k-th pixel in u and v only"
+    )
     subvoxel: bool = Field(False, description="acoustic render: sub-voxel entry depth")
 
 

@@ -179,6 +179,18 @@ class Pipeline:
         self.camera: PinholeCamera = self.rectifier.camera
         self.H, self.W = self.camera.height, self.camera.width
         self.K = torch.as_tensor(self.camera.K, dtype=torch.float32, device=self.device)[None]
+        # D_A only feeds the one-number fit s_m: a strided pixel grid is enough (and cheaper).
+        st = config.scale.acoustic_stride
+        self._a_off = st // 2
+        c = self.camera
+        self.acoustic_camera = PinholeCamera(
+            len(range(self._a_off, self.W, st)),
+            len(range(self._a_off, self.H, st)),
+            c.fx / st,
+            c.fy / st,
+            (c.cx - self._a_off) / st,
+            (c.cy - self._a_off) / st,
+        )
         th = config.thresholds
         g = config.graph
         self.graph = FactorGraph(
@@ -228,6 +240,8 @@ class Pipeline:
 
     def _scale(self, X_ii: torch.Tensor, C_ii: torch.Tensor, D_A: torch.Tensor):
         s = self.config.scale
+        o, st = self._a_off, s.acoustic_stride
+        X_ii, C_ii = X_ii[o::st, o::st], C_ii[o::st, o::st]
         D_O = X_ii.norm(dim=-1)
         est = ransac_scale(
             D_O,
@@ -303,7 +317,7 @@ class Pipeline:
         timer.lap("rectify")
         enc = self.model.encode(x)
         timer.lap("encode")
-        D_A = self.acoustic_depth(self.camera, T_Wf).to(self.device, torch.float32)
+        D_A = self.acoustic_depth(self.acoustic_camera, T_Wf).to(self.device, torch.float32)
         timer.lap("acoustic")
         info = StepInfo(image=img, D_A=D_A)
         if self.mode == "init":

@@ -1,0 +1,8 @@
+# Preset for the classical stereo backend (models.stereo) on a CPU: the real-time CPU settings
+# plus thresholds calibrated on simulated data for that backend's confidence scale
+# (C = 1 + 9 w, Q = 10 w_tex; see docs/fusion.md, "Calibrating the thresholds").
+inherit: fusion_realtime_cpu.yaml
+thresholds:
+  tau_i: 3.0     # τ_i: stereo confidences rarely exceed ~5 between neighbouring frames
+  tau_c: 1.3     # τ_c
+  tau_q: 2.0     # τ_q
