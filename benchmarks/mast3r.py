@@ -75,6 +75,12 @@ def main() -> None:
     ap.add_argument("--dtype", default="fp32", choices=["fp32", "bf16", "fp16"])
     ap.add_argument("--compile", action="store_true", help="torch.compile encoder and decoder")
     ap.add_argument("--threads", type=int, default=0, help="torch threads (0: leave default)")
+    ap.add_argument(
+        "--channels-last",
+        choices=["auto", "on", "off"],
+        default="auto",
+        help="DPT memory layout (auto: on for CPU)",
+    )
     ap.add_argument("--runs", type=int, default=3)
     ap.add_argument("--warmup", type=int, default=1)
     ap.add_argument("--width", type=int, default=512)
@@ -91,7 +97,8 @@ def main() -> None:
     t0 = time.perf_counter()
     net = random_model(dev)
     build_s = time.perf_counter() - t0
-    be = Mast3rBackend(net, device=dev, dtype=args.dtype)
+    cl = {"auto": None, "on": True, "off": False}[args.channels_last]
+    be = Mast3rBackend(net, device=dev, dtype=args.dtype, channels_last=cl)
     if args.compile:
         net.encode = torch.compile(net.encode, dynamic=False)  # type: ignore[method-assign]
         net.decode = torch.compile(net.decode, dynamic=False)  # type: ignore[method-assign]
@@ -116,6 +123,7 @@ def main() -> None:
         "threads": torch.get_num_threads(),
         "dtype": args.dtype,
         "compile": args.compile,
+        "channels_last": net.downstream_head1.dpt.memory_format == torch.channels_last,
         "size_wh": [args.width, args.height],
         "torch": torch.__version__,
         "build_s": build_s,

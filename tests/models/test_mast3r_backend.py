@@ -43,9 +43,10 @@ def fx(shared_dir: Path):
     )
 
 
-def test_backend_pair_prediction_matches_reference(fx):
+@pytest.mark.parametrize("channels_last", [True, False])
+def test_backend_pair_prediction_matches_reference(fx, channels_last):
     model, inp, ref = fx
-    be = Mast3rBackend(model, device="cpu")
+    be = Mast3rBackend(model, device="cpu", channels_last=channels_last)
     assert isinstance(be, PointmapModel) and be.name == "mast3r" and not be.needs_pose
     pred = be.predict(inp["view1.img"], inp["view2.img"], T_ij=torch.eye(4)[None])
     assert isinstance(pred, PairPrediction)

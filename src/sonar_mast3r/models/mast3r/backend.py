@@ -50,6 +50,8 @@ class Mast3rBackend(PointmapModel):
         device: where to run; the model is moved there.
         dtype: compute dtype of encoder and decoders (``"fp32"``, ``"bf16"``, ``"fp16"``
             (CUDA only)); heads and outputs are always float32.
+        channels_last: DPT convolutions in channels-last layout; ``None`` = on for CPU
+            (about 20% faster DPT with oneDNN there), off elsewhere (not measured yet).
     """
 
     name = "mast3r"
@@ -60,6 +62,7 @@ class Mast3rBackend(PointmapModel):
         model: Mast3rNet,
         device: torch.device | str | None = None,
         dtype: str | torch.dtype = "fp32",
+        channels_last: bool | None = None,
     ) -> None:
         dev = resolve_device(device) if device is not None else next(model.parameters()).device
         super().__init__(dev)
@@ -67,6 +70,7 @@ class Mast3rBackend(PointmapModel):
         if self.dtype == torch.float16 and dev.type != "cuda":
             raise DeviceError("fp16 autocast needs CUDA; use bf16 or fp32 on the CPU")
         self.model = model.to(dev).eval().requires_grad_(False)
+        self.model.use_channels_last(dev.type == "cpu" if channels_last is None else channels_last)
         self.desc_dim = model.config.desc_dim
 
     @classmethod

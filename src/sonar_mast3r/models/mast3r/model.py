@@ -122,6 +122,17 @@ class Mast3rNet(nn.Module):
         self.downstream_head1 = CatMlpDptHead(cfg)
         self.downstream_head2 = CatMlpDptHead(cfg)
 
+    def use_channels_last(self, enabled: bool = True) -> Mast3rNet:
+        """Run the DPT convolutions in channels-last layout (faster oneDNN convs on CPU).
+
+        Numerically equivalent up to float rounding (different conv kernels).
+        """
+        fmt = torch.channels_last if enabled else torch.contiguous_format
+        for head in (self.downstream_head1, self.downstream_head2):
+            head.dpt.to(memory_format=fmt)
+            head.dpt.memory_format = fmt
+        return self
+
     # ------------------------------------------------------------------ encoder
     def encode(self, img: torch.Tensor) -> EncoderOutput:
         """Encode images (B, 3, H, W) in [-1, 1]; H and W must be multiples of 16."""
