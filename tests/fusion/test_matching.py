@@ -71,3 +71,22 @@ def test_refine_matches_finds_planted_descriptor() -> None:
     start = torch.tensor([[[27, 20]]])  # reachable on the coarse (dilation 2) lattice
     q = matching.refine_matches(D1, D2q, start, radius=3, dilation_max=2)
     assert q.tolist() == target.tolist()
+
+
+def test_scharr_gradients_equal_the_cross_correlation() -> None:
+    g = torch.Generator().manual_seed(1)
+    R = torch.randn(2, 9, 11, 3, generator=g)
+    gx, gy = matching._scharr_gradients(R)
+    k = torch.tensor([[-3.0, 0, 3], [-10, 0, 10], [-3, 0, 3]]) / 32
+    x = torch.nn.functional.pad(
+        R.permute(0, 3, 1, 2).reshape(6, 1, 9, 11), (1, 1, 1, 1), mode="reflect"
+    )
+    ref_x = (
+        torch.nn.functional.conv2d(x, k.view(1, 1, 3, 3)).reshape(2, 3, 9, 11).permute(0, 2, 3, 1)
+    )
+    ref_y = (
+        torch.nn.functional.conv2d(x, k.T.reshape(1, 1, 3, 3))
+        .reshape(2, 3, 9, 11)
+        .permute(0, 2, 3, 1)
+    )
+    assert torch.allclose(gx, ref_x, atol=1e-6) and torch.allclose(gy, ref_y, atol=1e-6)

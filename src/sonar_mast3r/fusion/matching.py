@@ -44,20 +44,17 @@ class MatchResult:
 
 
 def _scharr_gradients(R: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-    """Scharr/32 x and y gradients of (B, H, W, C), reflect padding; returns two (B, H, W, C)."""
-    B, H, W, C = R.shape
-    x = R.permute(0, 3, 1, 2).reshape(B * C, 1, H, W)
-    x = F.pad(x, (1, 1, 1, 1), mode="reflect")
-    kx = (
-        torch.tensor(
-            [[-3.0, 0.0, 3.0], [-10.0, 0.0, 10.0], [-3.0, 0.0, 3.0]], dtype=R.dtype, device=R.device
-        )
-        / 32.0
-    )
-    k = torch.stack((kx, kx.T)).unsqueeze(1)  # (2, 1, 3, 3)
-    g = F.conv2d(x, k)  # cross-correlation, (B*C, 2, H, W)
-    g = g.reshape(B, C, 2, H, W).permute(2, 0, 3, 4, 1)
-    return g[0], g[1]
+    """Scharr/32 x and y gradients of (B, H, W, C), reflect padding; returns two (B, H, W, C).
+
+    Same values as cross-correlating with ``[[-3, 0, 3], [-10, 0, 10], [-3, 0, 3]] / 32`` (and its
+    transpose), written as shifted differences: ~4x cheaper than ``conv2d`` on a CPU.
+    """
+    x = F.pad(R.permute(0, 3, 1, 2), (1, 1, 1, 1), mode="reflect")  # (B, C, H+2, W+2)
+    dx = x[..., 2:] - x[..., :-2]
+    gx = (3.0 * (dx[..., :-2, :] + dx[..., 2:, :]) + 10.0 * dx[..., 1:-1, :]) / 32.0
+    dy = x[..., 2:, :] - x[..., :-2, :]
+    gy = (3.0 * (dy[..., :-2] + dy[..., 2:]) + 10.0 * dy[..., 1:-1]) / 32.0
+    return gx.permute(0, 2, 3, 1), gy.permute(0, 2, 3, 1)
 
 
 def _bilinear(table: torch.Tensor, p: torch.Tensor, W: int) -> torch.Tensor:
