@@ -227,6 +227,16 @@ def test_bad_configs():
         carve(floor_pass(2), CarveConfig(mode="reference", voxel_size=GEOM.range_resolution * 10))
 
 
+def test_non_uniform_beam_table_is_refused():
+    from dataclasses import replace
+
+    ac = floor_pass(2)
+    table = np.sort(np.random.default_rng(0).uniform(-1.1, 1.1, GEOM.n_beams))
+    ac.geometry = replace(GEOM, beam_angles_table=table)
+    with pytest.raises(ConfigError, match="evenly spaced"):
+        carve(ac, CarveConfig(voxel_size=0.1))
+
+
 def test_yaml_presets_and_bad_yaml(tmp_path):
     assert CarveConfig.preset("acoustic").voxel_size == 0.05
     assert CarveConfig.preset("acoustic_reference").mode == "reference"

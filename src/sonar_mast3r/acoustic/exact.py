@@ -66,6 +66,7 @@ class ExactCarver:
         g = geometry
         self.R, self.N = g.n_ranges, g.n_beams
         v = spec.voxel_size
+        _require_uniform_tables(g)
 
         # polar conversion (cartesian datasets): nearest cartesian pixel of each bin centre,
         # gathered on the host while the frames are stacked (numpy's take is the fastest gather)
@@ -312,3 +313,22 @@ def _dilate_rows(y: torch.Tensor, h: int) -> torch.Tensor:
         m = m[:, :-span] | m[:, span:]
         span *= 2
     return m[:, :n] | m[:, w - span : w - span + n]
+
+
+def _require_uniform_tables(g: SonarGeometry) -> None:
+    """The lookup assumes evenly spaced beams and range bins (the geometry's defaults)."""
+    from sonar_mast3r.errors import ConfigError
+
+    b = np.arange(g.n_beams)
+    beams = (b + 0.5) * g.azimuth_fov / g.n_beams - g.azimuth_fov / 2
+    ranges = (np.arange(g.n_ranges) + 0.5) * g.range_resolution
+    dth = g.azimuth_fov / g.n_beams
+    if (
+        np.abs(g.beam_angles() - beams).max() > 0.05 * dth
+        or np.abs(g.ranges() - ranges).max() > 0.05 * g.range_resolution
+    ):
+        raise ConfigError(
+            "exact carving needs evenly spaced beams and range bins (beam centres at "
+            "(b + 0.5) * fov / n - fov / 2, bins at (p + 0.5) * max_range / n_ranges); this "
+            "sonar's beam_angles_table / ranges_table differ"
+        )

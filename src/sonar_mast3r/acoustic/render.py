@@ -116,7 +116,7 @@ class DepthRenderer:
         """
         dev = self.device
         v = self.voxel
-        X, Y, Z = self.shape
+        _, Y, Z = self.shape
         dims = torch.as_tensor(self.shape, device=dev, dtype=torch.float32)
         q0 = (o - self.origin.float()) / v
         # slab test against the grid box [0, dims] -> sample range [k, k_end]
@@ -132,20 +132,21 @@ class DepthRenderer:
         vox_hit = torch.full((n,), -1, dtype=torch.int64, device=dev)
         active = (k <= k_end).nonzero(as_tuple=True)[0]
         qa, da, k, k_end = q0[active], d[active], k[active], k_end[active]
-        hi = torch.as_tensor([X, Y, Z], device=dev, dtype=torch.float32)
         strides = torch.as_tensor([(Y + 2) * (Z + 2), Z + 2, 1], device=dev, dtype=torch.float32)
         offset = float(strides.sum())  # the padded table starts one voxel before the grid
         skip = self._skip_padded
         # Rays that finish keep iterating harmlessly (a hit has skip 0, so its k stays put)
         # until at least half of the batch is done; then the batch is compacted.
         while active.numel():
+            # k never passes k_end + 1, so a sample is at most one voxel outside the grid:
+            # inside the padded table without clamping
             q = torch.addcmul(qa, da, k[:, None]).floor_()
-            q = torch.maximum(torch.minimum(q, hi), torch.full_like(hi, -1.0))
-            flat = (torch.mv(q, strides) + offset).to(torch.int64)
+            flat = torch.addmv(torch.full_like(k, offset), q, strides).to(torch.int64)
             s = skip.index_select(0, flat)
             hit = (s == 0) & (k <= k_end)
             k += s
             done = hit | (k > k_end)
+            torch.minimum(k, k_end + 1.0, out=k)
             n_done = int(done.sum())
             if 2 * n_done >= done.numel() or n_done == done.numel():
                 idx = done.nonzero(as_tuple=True)[0]
