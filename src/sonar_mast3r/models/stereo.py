@@ -5,7 +5,8 @@ the demo (issue 5). For a pair (i, j) with known relative pose ``T_ij`` (the arm
 kinematics) and shared intrinsics ``K`` it
 
 1. computes dense correspondences with OpenCV's DIS optical flow, forward (i -> j) and
-   backward (j -> i), on downscaled images, then upsamples the flow;
+   backward (j -> i), on downscaled images, guided by the pose (the second image is pre-warped
+   by the homography of a plane at the typical standoff, see :func:`plane_homography`);
 2. triangulates every pixel of i (and of j) with the known baseline (midpoint method), keeping
    the point on the pixel's own ray, so ``X_ii`` and ``X_ji`` are metric and ray-consistent;
 3. scores each pixel with a confidence ``C = 1 + c_gain * w`` where ``w in [0, 1]`` is the
