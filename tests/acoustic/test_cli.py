@@ -109,3 +109,37 @@ def test_bad_input_exit_code_2(tmp_path, oasis_tank):
     with pytest.raises(SystemExit) as e:
         main(["acoustic", str(tmp_path / "missing"), "--out", str(tmp_path)])
     assert e.value.code == 2
+
+
+def test_config_file_mode_is_kept_unless_overridden(tmp_path, oasis_tank, carved):
+    cfg = tmp_path / "c.yaml"
+    cfg.write_text("mode: reference\nbatch_frames: 8\n")
+    res = run(
+        "acoustic",
+        str(oasis_tank),
+        "--out",
+        str(tmp_path / "a"),
+        "--config",
+        str(cfg),
+        "--max-frames",
+        "5",
+    )
+    assert res.exit_code == 0, res.output
+    assert json.loads((tmp_path / "a" / "acoustic_stats.json").read_text())["mode"] == "reference"
+    res = run(
+        "acoustic",
+        str(oasis_tank),
+        "--out",
+        str(tmp_path / "b"),
+        "--config",
+        str(cfg),
+        "--max-frames",
+        "5",
+        "--mode",
+        "exact",
+        "--voxel-size",
+        "0.1",
+    )
+    assert res.exit_code == 0, res.output
+    stats = json.loads((tmp_path / "b" / "acoustic_stats.json").read_text())
+    assert stats["mode"] == "exact" and stats["voxel_size"] == 0.1

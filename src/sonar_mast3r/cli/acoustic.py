@@ -21,10 +21,10 @@ def register(app: typer.Typer) -> None:
 def acoustic(
     dataset: Path = typer.Argument(..., help=_DATASET_HELP),
     out: Path = typer.Option(..., "--out", help="Output folder (created if needed)."),
-    mode: str = typer.Option(
-        "exact",
+    mode: str | None = typer.Option(
+        None,
         "--mode",
-        help="exact (frustum-exact, any voxel size) or reference (published "
+        help="exact (frustum-exact, any voxel size; the default) or reference (published "
         "OASIS, voxel = 10 range bins).",
     ),
     voxel_size: float | None = typer.Option(
@@ -33,7 +33,9 @@ def acoustic(
         help="Voxel edge in metres (exact: default 0.05; reference: a "
         "multiple of the range bin, default 10 bins).",
     ),
-    device: str = typer.Option("cpu", "--device", help="cpu, cuda, cuda:N or auto."),
+    device: str | None = typer.Option(
+        None, "--device", help="cpu (default), cuda, cuda:N or auto."
+    ),
     config: Path | None = typer.Option(
         None,
         "--config",
@@ -59,7 +61,7 @@ def acoustic(
     from sonar_mast3r.io.atomic import write_json
     from sonar_mast3r.io.loader import detect_layout, load_dataset
 
-    if mode not in ("exact", "reference"):
+    if mode is not None and mode not in ("exact", "reference"):
         raise ConfigError(f"--mode must be 'exact' or 'reference', got {mode!r}")
     if mesh_format not in MESH_FORMATS:
         raise ConfigError(f"--mesh-format must be one of {MESH_FORMATS}, got {mesh_format!r}")
@@ -75,9 +77,9 @@ def acoustic(
     overrides: dict[str, Any] = {}
     if config is not None:  # file values override the dataset's published parameters
         overrides.update(CarveConfig.from_yaml(config).model_dump(exclude_unset=True))
-    overrides.update({"mode": mode, "device": device})
-    if voxel_size is not None:
-        overrides["voxel_size"] = voxel_size
+    for key, value in (("mode", mode), ("device", device), ("voxel_size", voxel_size)):
+        if value is not None:
+            overrides[key] = value
     cfg = CarveConfig.for_dataset_metadata(ds.metadata, **overrides)
     result = cfg.setup().carve(ds.acoustic, progress=True)
     out.mkdir(parents=True, exist_ok=True)
@@ -108,7 +110,9 @@ def render_depth_cmd(
     scale: float = typer.Option(
         1.0, "--scale", min=0.01, max=1.0, help="Render at this fraction of the image size."
     ),
-    device: str = typer.Option("cpu", "--device", help="cpu, cuda, cuda:N or auto."),
+    device: str | None = typer.Option(
+        None, "--device", help="cpu (default), cuda, cuda:N or auto."
+    ),
 ) -> None:
     """Render the acoustic depth image at every camera pose of DATASET.
 
