@@ -58,22 +58,21 @@ def _scharr_gradients(R: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
 
 
 def _bilinear(table: torch.Tensor, p: torch.Tensor, W: int) -> torch.Tensor:
-    """Sample a (B, H*W, C) table at float pixels p (B, N, 2) whose 4 neighbours exist."""
+    """Sample a (B, H*W, C) table at float pixels p (B, N, 2) whose 4 neighbours exist.
+
+    One gather for the four corners of ``floor(p)`` (weights ``(1-du)(1-dv)``, ``du(1-dv)``,
+    ``(1-du)dv``, ``du dv``).
+    """
     u, v = p[..., 0], p[..., 1]
     u0, v0 = torch.floor(u), torch.floor(v)
-    du, dv = (u - u0).unsqueeze(-1), (v - v0).unsqueeze(-1)
+    du, dv = u - u0, v - v0
     i00 = (u0 + W * v0).long()
+    idx = torch.stack((i00, i00 + 1, i00 + W, i00 + W + 1), 1)  # (B, 4, N)
+    B, _, N = idx.shape
     C = table.shape[-1]
-
-    def g(idx: torch.Tensor) -> torch.Tensor:
-        return torch.gather(table, 1, idx.unsqueeze(-1).expand(-1, -1, C))
-
-    return (
-        g(i00) * (1 - du) * (1 - dv)
-        + g(i00 + 1) * du * (1 - dv)
-        + g(i00 + W) * (1 - du) * dv
-        + g(i00 + W + 1) * du * dv
-    )
+    vals = torch.gather(table, 1, idx.reshape(B, 4 * N, 1).expand(-1, -1, C)).view(B, 4, N, C)
+    w = torch.stack(((1 - du) * (1 - dv), du * (1 - dv), (1 - du) * dv, du * dv), 1)
+    return (vals * w.unsqueeze(-1)).sum(1)
 
 
 def iter_proj(
