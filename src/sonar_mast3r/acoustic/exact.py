@@ -3,13 +3,14 @@ frame, looked up at its true range and azimuth (``docs/acoustic.md``).
 
 Per batch of frames:
 
-1. the stored images become polar (B, R, N) (bilinear from the cartesian fan image), are
+1. the stored images become polar (B, R, N) (nearest cartesian pixel of each bin centre), are
    z-score thresholded (:mod:`sonar_mast3r.acoustic.preprocess`) and dilated to a voxel's
    footprint: a pixel of the lookup image is a return when any return lies within
    ``+-footprint * v / 2`` in range and ``+-footprint * v / (2 r)`` in azimuth, so the lookup
    matches the voxel size whatever it is (integral image, four gathers);
 2. the grid is cut into cubic blocks; a conservative test of each block's centre against the
-   frustum inflated by the block radius keeps the few blocks a frame can touch;
+   frustum inflated by the block radius keeps the few blocks a frame can touch (blocks deep
+   inside the frustum skip the per-voxel tests of step 3);
 3. for every voxel of a kept block, its centre in the sonar frame ``s = R^T (c - t)`` is an
    affine function of the voxel index (one broadcast add per axis); the centre is in the
    frustum when ``r_min <= |s| < r_max``, ``|atan2(s_y, s_x)| <= fov / 2`` and
@@ -161,8 +162,9 @@ class ExactCarver:
             torch.gt(hi, lo, out=out[:, a:b])
         return out
 
-    def _keep_blocks(self, Rw: torch.Tensor, tw: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """(frame, block) pairs whose block may intersect the frustum (conservative)."""
+    def _keep_blocks(self, Rw: torch.Tensor, tw: torch.Tensor):
+        """(frame, block) pairs whose block may intersect the frustum (conservative), and
+        whether the block lies entirely inside it."""
         s = (
             torch.einsum("nk,bkj->bnj", self._block_centre, Rw)
             - torch.einsum("bk,bkj->bj", tw, Rw)[:, None]
@@ -179,7 +181,18 @@ class ExactCarver:
         el = torch.atan2(s[..., 2].abs(), h)
         ang = (el - self.half_ap).clamp(0, math.pi / 2)
         keep &= (d * torch.sin(ang) < rho) | (d < rho)
-        return keep.nonzero(as_tuple=True)
+        # blocks entirely inside the frustum (with a small safety margin) skip the tests
+        m = rho + 1e-4
+        full = keep & (d + m < self.r_max) & (d - m > self.r_min) & (el < self.half_ap)
+        full &= d * torch.sin((self.half_ap - el).clamp_min(0.0)) > m
+        if self.half_fov < math.pi / 2:
+            full &= (-sa * s[..., 0] + ca * s[..., 1] < -m) & (
+                -sa * s[..., 0] - ca * s[..., 1] < -m
+            )
+        else:
+            full &= False
+        fr, blk = keep.nonzero(as_tuple=True)
+        return fr, blk, full[fr, blk]
 
     def run(self, images, poses: np.ndarray, *, progress: bool = False):
         """Carve frames; returns int32 obs, occ counts (X, Y, Z) on the device."""
@@ -203,7 +216,7 @@ class ExactCarver:
             table = self.lookup_images(images[sl]).reshape(-1)
             T = torch.as_tensor(poses[sl], device=dev)
             Rw, tw = T[:, :3, :3], T[:, :3, 3]
-            fr, blk = self._keep_blocks(Rw, tw)
+            fr, blk, full = self._keep_blocks(Rw, tw)
             if fr.numel() == 0:
                 continue
             # sonar-frame centre of each kept block's first voxel and the per-axis steps
@@ -215,25 +228,28 @@ class ExactCarver:
             guard = table.numel()
             table = torch.cat((table, table.new_zeros(1)))  # index ``guard`` reads False
             fbase = (fr * (R_ * N_)).to(torch.float32)
-            for c0 in range(0, fr.numel(), per_chunk):
-                c1 = min(c0 + per_chunk, fr.numel())
-                inside, hit = self._chunk(
-                    s0[c0:c1],
-                    ax[c0:c1],
-                    fbase[c0:c1],
-                    table,
-                    guard,
-                    tan_fov,
-                    wide,
-                    tan2_ap,
-                    rmin2,
-                    rmax2,
-                    R_,
-                    N_,
-                    inv_dcol,
-                )
-                obs8.index_add_(0, blk[c0:c1], inside)
-                occ8.index_add_(0, blk[c0:c1], hit)
+            for is_full in (False, True):
+                sel = (full == is_full).nonzero(as_tuple=True)[0]
+                for c0 in range(0, sel.numel(), per_chunk):
+                    ix = sel[c0 : c0 + per_chunk]
+                    inside, hit = self._chunk(
+                        s0[ix],
+                        ax[ix],
+                        fbase[ix],
+                        table,
+                        guard,
+                        tan_fov,
+                        wide,
+                        tan2_ap,
+                        rmin2,
+                        rmax2,
+                        R_,
+                        N_,
+                        inv_dcol,
+                        tests=not is_full,
+                    )
+                    obs8.index_add_(0, blk[ix], inside)
+                    occ8.index_add_(0, blk[ix], hit)
             obs += obs8  # per-batch uint8 counts (a batch has < 256 frames)
             occ += occ8
         return self._unblock(obs), self._unblock(occ)
@@ -253,6 +269,7 @@ class ExactCarver:
         n_rows,
         n_cols,
         inv_dcol,
+        tests: bool = True,
     ):
         """Frustum test and lookup for the voxels of K kept blocks: uint8 (K, k^3) inside and
         hit flags. In-place float32 arithmetic keeps the number of temporaries small."""
@@ -269,23 +286,26 @@ class ExactCarver:
         h2.addcmul_(sy, sy)
         r2 = torch.addcmul(h2, sz, sz)
         t1 = torch.empty_like(sx)
-        inside = r2 < rmax2
-        inside &= r2 >= rmin2
-        if wide:
-            torch.atan2(sy, sx, out=t1)
-            inside &= t1.abs_() <= self.half_fov
-        else:
-            torch.abs(sy, out=t1)
-            inside &= t1 <= sx * tan_fov
-        torch.mul(sz, sz, out=t1)
-        h2.mul_(tan2_ap)
-        inside &= t1 <= h2
+        if tests:
+            inside = r2 < rmax2
+            inside &= r2 >= rmin2
+            if wide:
+                torch.atan2(sy, sx, out=t1)
+                inside &= t1.abs_() <= self.half_fov
+            else:
+                torch.abs(sy, out=t1)
+                inside &= t1 <= sx * tan_fov
+            torch.mul(sz, sz, out=t1)
+            h2.mul_(tan2_ap)
+            inside &= t1 <= h2
+        else:  # the whole block is inside the frustum
+            inside = torch.ones(sx.shape, dtype=torch.bool, device=sx.device)
         # table index (float32 is exact below 2^24): (frame * R + row) * N + column
         r2.sqrt_().mul_(self.inv_dr).floor_().clamp_(max=n_rows - 1)
         torch.atan2(sy, sx, out=t1)
         t1.add_(self.half_fov).mul_(inv_dcol).floor_().clamp_(0, n_cols - 1)
         r2.mul_(n_cols).add_(t1).add_(fbase[:, None])
-        idx = torch.where(inside, r2, float(guard)).to(torch.int32)
+        idx = (torch.where(inside, r2, float(guard)) if tests else r2).to(torch.int32)
         hit = table.index_select(0, idx.reshape(-1)).reshape(K, -1)  # guard reads False
         return inside.view(torch.uint8), hit.view(torch.uint8)
 
