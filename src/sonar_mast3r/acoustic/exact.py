@@ -7,8 +7,8 @@ Per batch of frames:
    z-score thresholded (:mod:`sonar_mast3r.acoustic.preprocess`) and dilated to a voxel's
    footprint: a pixel of the lookup image is a return when any return lies within
    ``+-footprint * v / 2`` in range and ``+-footprint * v / (2 r)`` in azimuth, so the lookup
+   matches the voxel size whatever it is (row-wise cumulative sums, sliced per run of rows
    sharing a width);
-   matches the voxel size whatever it is (integral image, four gathers);
 2. the grid is cut into cubic blocks; a conservative test of each block's centre against the
    frustum inflated by the block radius keeps the few blocks a frame can touch (blocks deep
    inside the frustum skip the per-voxel tests of step 3);
