@@ -112,6 +112,7 @@ def run_turbidity_benchmark(cfg: BenchmarkConfig, out: str | Path) -> list[Row]:
     from sonar_mast3r.eval.demo import (
         DemoConfig,
         carve_config,
+        default_fusion_preset,
         fusion_config_file,
         make_backend,
         run_fusion,
@@ -162,7 +163,9 @@ def run_turbidity_benchmark(cfg: BenchmarkConfig, out: str | Path) -> list[Row]:
     grid.save(out / "occupancy.npz")
     prepared = PreparedGroundTruth.from_dataset(first, EvalConfig())
     cam = first.optical.camera
-    fusion_file = fusion_config_file(out, cfg.backend, "fusion_realtime_cpu", cam.width, cam.height)
+    fusion_file = fusion_config_file(
+        out, cfg.backend, default_fusion_preset(cfg.backend), cam.width, cam.height
+    )
     rows: list[Row] = []
     for p in cfg.presets:
         ds = datasets[p]

@@ -37,7 +37,9 @@ class DemoConfig(BaseModel):
     camera_rate_hz: float = Field(3.0, gt=0, description="camera frames per second simulated")
     sonar_frames: int = Field(120, gt=0)
     sim_preset: str = "tiny"
-    fusion_preset: str = "fusion_realtime_cpu"
+    fusion_preset: str | None = Field(
+        None, description="fusion preset (None: fusion_stereo for stereo, fusion for MASt3R)"
+    )
     rrd: bool = Field(True, description="record the run for the rerun viewer (recording.rrd)")
     reuse_dataset: bool = Field(
         False, description="load OUT/dataset when it exists instead of simulating again"
@@ -103,6 +105,11 @@ def make_backend(backend: str, checkpoint: Path | None, device):
     from sonar_mast3r.cli.run import build_backend
 
     return build_backend(backend, checkpoint, str(device))
+
+
+def default_fusion_preset(backend: str) -> str:
+    """The fusion owner's preset for a backend (thresholds calibrated per confidence scale)."""
+    return "fusion_stereo" if backend == "stereo" else "fusion"
 
 
 def fusion_config_file(out_dir: Path, backend: str, preset: str, width: int, height: int) -> str:
@@ -211,7 +218,11 @@ def run_demo(cfg: DemoConfig, out: str | Path) -> dict:
         checkpoint=ckpt,
         device=device,
         fusion_preset=fusion_config_file(
-            out, backend, cfg.fusion_preset, ds.optical.camera.width, ds.optical.camera.height
+            out,
+            backend,
+            cfg.fusion_preset or default_fusion_preset(backend),
+            ds.optical.camera.width,
+            ds.optical.camera.height,
         ),
         rrd=rrd,
     )
