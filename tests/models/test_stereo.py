@@ -297,3 +297,13 @@ def test_config_preset_and_errors(tmp_path):
         load_stereo_config(tmp_path / "missing.yaml")
     cfg = StereoConfig(desc_scales=((1.0, 1), (3.0, 4)))
     assert cfg.setup().desc_dim == 16
+
+
+def test_flat_images_give_floor_outputs(model, pair):
+    """A featureless frame (e.g. the haze at preset H up close): finite, C = 1, Q = 0."""
+    _, _, _, _, T_ij = pair
+    flat = np.full((H, W, 3), 150, np.uint8)
+    p = _predict(model, flat, flat, T_ij)
+    assert torch.allclose(p.C_i, torch.ones_like(p.C_i)) and p.Q_i.max() < 1e-3
+    assert torch.isfinite(p.X_ii).all() and torch.isfinite(p.X_ji).all()
+    assert torch.allclose(p.D_i.norm(dim=-1), torch.ones(1, H, W), atol=1e-5)
