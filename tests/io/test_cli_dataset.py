@@ -57,9 +57,8 @@ def test_tank_to_native_round_trip(oasis_tank, tmp_path, app):
     back = read_native(root)
     assert_same(ds, back)
     assert back.metadata["oasis"]["voxel_size"] == 2.0 / 398 * 10
-    assert (
-        back.acoustic.geometry.cartesian_mirrored and back.acoustic.geometry.layout == "cartesian"
-    )
+    geometry = back.acoustic.geometry
+    assert not geometry.cartesian_mirrored and geometry.layout == "cartesian"
     assert [f.index for f in back.acoustic.frames] == [0, 600, 1222]
     res = CliRunner().invoke(app, ["info", str(oasis_tank), "--json", "--max-frames", "2"])
     assert res.exit_code == 0, res.output

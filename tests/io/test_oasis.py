@@ -56,7 +56,7 @@ def test_synthetic_folder_conventions(tmp_path):
     ds = load_dataset(root)
     assert ds.name == "scene"
     ac = ds.acoustic
-    assert ac.geometry.layout == "cartesian" and ac.geometry.cartesian_mirrored
+    assert ac.geometry.layout == "cartesian" and not ac.geometry.cartesian_mirrored
     assert len(ac.frames) == 5
     stored = np.asarray(Image.open(root / "sonar" / "image_0003.png"))
     np.testing.assert_array_equal(ac.frames[3].image, stored)  # as stored: not un-mirrored
@@ -170,7 +170,7 @@ def test_tank_first_frames_and_conventions(oasis_tank):
     ds = read_oasis(oasis_tank, max_frames=3)
     g = ds.acoustic.geometry
     assert (g.n_ranges, g.n_beams, g.cartesian_width) == (398, 512, 722)
-    assert g.layout == "cartesian" and g.cartesian_mirrored
+    assert g.layout == "cartesian" and not g.cartesian_mirrored
     assert np.degrees(g.azimuth_fov) == pytest.approx(130) and g.max_range == 2.0
     img = ds.acoustic.frames[0].image
     assert img.shape == (398, 722) and img.dtype == np.uint8 and img.max() > 0

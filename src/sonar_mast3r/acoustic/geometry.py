@@ -10,8 +10,8 @@ Conventions (see :mod:`sonar_mast3r.io.sonar`):
   i.e. range ``hypot(x, y) * range_resolution`` and azimuth ``atan2(x, y)``; row 0 is the far
   edge and the sonar head sits just below the last row.
 * Mirroring: with ``geometry.cartesian_mirrored`` the stored columns run the other way
-  (``x = (W - 1) / 2 - j``). The OASIS tank recording is read with the reference
-  implementation's net convention, see :func:`cartesian_column_sign`.
+  (``x = (W - 1) / 2 - j``). The OASIS tank recording is not mirrored in this sense (the
+  reference implementation's two flips cancel), see :func:`cartesian_column_sign`.
 
 Two families of remaps live here:
 
@@ -45,15 +45,13 @@ def range_table(geometry: SonarGeometry) -> np.ndarray:
 def cartesian_column_sign(geometry: SonarGeometry) -> float:
     """+1 when stored cartesian columns grow with +y_S (azimuth), -1 when they shrink.
 
-    The Oculus driver writes fan images mirrored; the OASIS reference mirrors them on load and
-    mirrors them back before projecting voxels, so its *net* reading of a stored image is
-    "+y_S is on the right" (``README``, "Mirroring / which side is which"). Carving the tank
-    recording both ways confirms it: the reference reading gives a sharp floor and tank wall,
-    the flipped reading smears them (see ``docs/acoustic.md``). So both flags read a stored
-    OASIS image the same way; ``cartesian_mirrored`` only documents how the file was written.
+    The OASIS reference mirrors tank images on load and mirrors them back before projecting
+    voxels, so its *net* reading of a stored image is "+y_S is on the right" (``README``,
+    "Mirroring / which side is which"), and the OASIS reader sets ``cartesian_mirrored=False``.
+    Carving the tank recording both ways confirms it: this reading gives a sharp floor and
+    tank wall, the flipped one smears them (see ``docs/acoustic.md``).
     """
-    del geometry  # the reading does not depend on the flag (kept for future sensors)
-    return 1.0
+    return -1.0 if geometry.cartesian_mirrored else 1.0
 
 
 def cartesian_center_column(geometry: SonarGeometry) -> float:

@@ -2,7 +2,7 @@
 
 Layout (see ``shared/data/oasis_tank/README.md``)::
 
-    <folder>/sonar/*.png      cartesian Oculus fan images, mirrored as the driver wrote them
+    <folder>/sonar/*.png      cartesian Oculus fan images (+y_S on the right as stored)
     <folder>/son_poses.pkl    list of 4x4 nested lists: sonar-to-world T_WS, one per sonar PNG
     <folder>/color/*.png      colour frames (1600 x 1200 RGB for the tank recording)
     <folder>/cam_poses.pkl    list of 4x4 nested lists: camera-to-world, camera turned 90 deg
@@ -12,8 +12,11 @@ Frame *k* of a pose list belongs to the *k*-th PNG in sorted file-name order.
 
 Conversions done here:
 
-* Sonar images are kept exactly as stored: uint8 gray (H, W), cartesian, left-right mirrored
-  (``SonarGeometry(layout="cartesian", cartesian_mirrored=True)``); colour PNGs are reduced with
+* Sonar images are kept exactly as stored: uint8 gray (H, W), cartesian
+  (``SonarGeometry(layout="cartesian", cartesian_mirrored=False)``). The driver wrote them
+  mirrored and the reference code flips them on load and back before projecting, so the net
+  reading of a stored image is "+y_S on the right" (dataset README, "Mirroring"; carving the
+  tank both ways confirms it, see ``docs/acoustic.md``). Colour PNGs are reduced with
   Pillow's ``convert("L")`` as the reference loader does.
 * Camera poses: the stored camera frame C is turned 90 deg about the optical axis relative to
   the image. With ``R = [[0,-1,0],[1,0,0],[0,0,1]]`` the reference uses the extrinsic
@@ -66,7 +69,9 @@ class OasisSonarParams(_Strict):
     azimuth_fov_deg: float = Field(130.0, gt=0.0, lt=360.0)
     elevation_aperture_deg: float = Field(20.0, gt=0.0, lt=180.0)
     cartesian_width: int | None = Field(722, gt=0, description="None: derive from the FOV")
-    mirrored: bool = Field(True, description="images stored left-right mirrored (driver)")
+    mirrored: bool = Field(
+        False, description="stored columns grow against +y_S (the tank PNGs do not: +y_S right)"
+    )
     frequency_hz: float = Field(1.2e6, gt=0.0)
     model: str = "Oculus M3000d"
 
@@ -204,7 +209,7 @@ def read_oasis(
         progress: show a rich progress bar while decoding images.
 
     Returns:
-        A dataset with ``acoustic`` (cartesian mirrored uint8 (398, 722) images as stored,
+        A dataset with ``acoustic`` (cartesian uint8 (398, 722) images as stored,
         ``T_WS`` poses), ``optical`` (uint8 RGB images, OpenCV ``T_WC`` poses, pinhole camera)
         and ``metadata["oasis"]`` (reconstruction parameters). Timestamps are synthesized.
 
