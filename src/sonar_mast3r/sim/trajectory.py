@@ -217,7 +217,12 @@ def pass_timing(
     rng: np.random.Generator,
 ) -> PassTiming:
     """``n_frames`` at ``rate_hz`` starting at a random phase after ``t0``; the nominal path is
-    time-scaled to fit. Logged = true + latency + jitter (kept strictly increasing)."""
+    time-scaled to fit. Logged = true + latency + jitter (kept strictly increasing).
+
+    The pose error a logging delay causes is that of the arm moving at its *nominal* speed, so
+    the delay is added in nominal path time, not scaled with the path: a short dataset that
+    compresses a long path into few frames must not turn 60 ms of latency into metres of motion.
+    """
     rate = timing.rate_hz
     period = 1.0 / rate
     phase = rng.uniform(0, period)
@@ -227,7 +232,7 @@ def pass_timing(
     span = max(n_frames - 1, 1) * period
     scale = traj.duration / span
     tau_true = (t_true - t_true[0]) * scale if n_frames else t_true
-    tau_logged = (t_logged - t_true[0]) * scale if n_frames else t_logged
+    tau_logged = tau_true + (t_logged - t_true) if n_frames else t_logged
     return PassTiming(t_true, t_logged, tau_true, tau_logged)
 
 
