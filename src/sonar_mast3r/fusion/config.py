@@ -109,6 +109,13 @@ class KeyframeConfig(_Cfg):
     filtering_mode: Literal["weighted_pointmap", "recent", "first"] = "weighted_pointmap"
     export_conf: float = Field(1.5, ge=0, description="points with C̄ > this go to the map")
     recovery_window: int = Field(10, gt=0, description="recent frames searched in recovery")
+    init_min_baseline: float = Field(
+        0.05,
+        ge=0,
+        description="metres: a backend that needs a baseline initializes against the latest "
+        "earlier frame at least this far away (consecutive 10 Hz frames are mm apart)",
+    )
+    init_history: int = Field(15, gt=0, description="earlier init frames kept as partners")
     color_correction: Literal["equalize", "clahe", "none"] = "equalize"
 
 

@@ -15,8 +15,9 @@ Per camera frame f (paper, section "Real-time Opti-Acoustic Processing"):
 
 Initialization (paper, "Initialization"): each frame is paired with itself until
 ``max(C_ii) > τ_i``. A backend that needs a baseline (``needs_pose``, e.g. the classical stereo
-backend, which cannot triangulate a frame paired with itself) pairs the frame with the previous
-frame instead, using the arm's relative pose.
+backend, which cannot triangulate a frame paired with itself) pairs the frame with the latest
+earlier frame whose camera centre is at least ``init_min_baseline`` away (the oldest kept one
+until the arm has moved that far), using the arm's relative pose.
 
 Frames are camera-to-world poses from the arm (float64 4x4, OpenCV camera frame); pointmaps are
 flattened row-major over the network image (``m = u + W v``).
@@ -212,7 +213,7 @@ class Pipeline:
         self.map = KeyframeMap()
         self.mode = "init"
         self.recent: deque[FrameState] = deque(maxlen=config.keyframes.recovery_window)
-        self._prev: FrameState | None = None
+        self._init_frames: deque[FrameState] = deque(maxlen=config.keyframes.init_history)
         self._warm: tuple[int, torch.Tensor] | None = None
         self._last_s_m: float | None = None
         self._gen = torch.Generator().manual_seed(config.seed)
@@ -336,14 +337,25 @@ class Pipeline:
         return res
 
     # ------------------------------------------------------------------ modes
+    def _init_partner(self, T_Wf: np.ndarray) -> FrameState | None:
+        """The latest earlier init frame at least ``init_min_baseline`` from ``T_Wf`` (else the
+        oldest kept one, the widest baseline available so far)."""
+        if not self._init_frames:
+            return None
+        need = self.config.keyframes.init_min_baseline
+        for s in reversed(self._init_frames):
+            if np.linalg.norm(s.T_WC[:3, 3] - T_Wf[:3, 3]) >= need:
+                return s
+        return self._init_frames[0]
+
     def _step_init(self, frame, T_Wf, img, enc, D_A, timer, info) -> FrameResult:
         th = self.config.thresholds
         state = FrameState(
             frame.index, float(frame.timestamp), T_Wf, img, enc, torch.zeros(0, 3), torch.zeros(0)
         )
         if self.model.needs_pose:
-            prev = self._prev
-            self._prev = state
+            prev = self._init_partner(T_Wf)
+            self._init_frames.append(state)
             if prev is None:
                 return FrameResult(
                     frame.index,
@@ -373,6 +385,7 @@ class Pipeline:
         state.s_m, state.s_p = est.scale, 1.0
         info.X_f, info.C_f = state.X, state.C
         self._add_keyframe(state, D_A, None, timer)
+        self._init_frames.clear()  # their encodings are not needed any more
         self.mode = "track"
         r.mode, r.keyframe_id, r.s_p = "keyframe", state.keyframe_id, 1.0
         return r
