@@ -138,8 +138,8 @@ def plot_sizes(table: SizeTable, path: str | Path, title: str = "") -> Path:
         f"scale bias {_fmt(100 * table.scale_bias, '+.1f')}%"
     )
     ax.set_title(f"{title}\n{sub}" if title else sub)
-    ax.set_ylim(0, 1.18 * max([*truth, *meas, 1e-3]))
-    ax.legend(loc="upper right", fontsize=8)
+    ax.set_ylim(0, 1.3 * max([*truth, *meas, 1e-3]))
+    ax.legend(loc="upper left", fontsize=8, ncols=2)
     ax.grid(axis="y", alpha=0.3)
     _save(fig, path)
     return path
