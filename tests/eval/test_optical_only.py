@@ -35,7 +35,7 @@ def test_tracks_an_unscaled_backend_up_to_a_similarity(tmp_path, one_thread):
     cfg = OpticalOnlyConfig(fusion=fc)
     rect = fc.rectify.setup(ds.optical.camera)
     model = GroundTruthPointmapDouble(rect.camera, scale_range=(0.5, 2.0), noise=0.002, seed=2)
-    true = ds.metadata["true_poses"]
+    true = ds.ground_truth.camera_poses
     for f, T in zip(ds.optical.frames, true, strict=True):
         model.register(rect.image(f.image), T, rect.depth(f.depth))
     info = optical_only(ds.optical.frames, ds.optical.camera, model, tmp_path, cfg)
