@@ -98,88 +98,100 @@ class DepthRenderer:
         n = H * W
         out = torch.full((P * n,), float("nan"), dtype=torch.float64, device=dev)
         if self.any_occupied:
-            d_world = torch.einsum("pij,nj->pni", T[:, :3, :3].float(), self._rays).reshape(-1, 3)
-            o_world = T[:, None, :3, 3].float().expand(P, n, 3).reshape(-1, 3)
-            t_hit, hit_vox = self._march(o_world, d_world, max_range)
+            # (P, 3, n) -> (3, P, n): one contiguous row per axis
+            d_world = torch.matmul(T[:, :3, :3].float(), self._rays.T).permute(1, 0, 2)
+            d_world = d_world.contiguous()
+            o_world = T[:, :3, 3]
+            out = self._march(o_world, d_world, max_range)
             if subvoxel:
-                t_hit = self._refine(o_world, d_world, t_hit, hit_vox)
-            out = t_hit
+                sel = torch.isfinite(out).nonzero(as_tuple=True)[0]
+                if sel.numel():
+                    os_ = o_world.float()[sel // n]
+                    ds = d_world.reshape(3, -1).index_select(1, sel).T
+                    out[sel] = self._refine(os_, ds, out[sel])
             if z_depth:
                 out = out * self._rays[:, 2].repeat(P)
         depth = out.to(torch.float32).reshape(P, H, W)
         return depth[0] if single else depth
 
-    def _march(self, o: torch.Tensor, d: torch.Tensor, max_range: float | None):
-        """First occupied sample ``t_k = k v`` of each ray; NaN and -1 where none.
+    def _march(self, o: torch.Tensor, d: torch.Tensor, max_range: float | None) -> torch.Tensor:
+        """First occupied sample ``t_k = k v`` of each ray; NaN where none.
 
-        Works in voxel units: sample k of a ray is at grid coordinate ``q0 + k d``.
+        ``o`` (P, 3) pose origins, ``d`` (3, P, n) unit world directions; returns (P * n,)
+        float64. Works in voxel units: sample k of a ray is at grid coordinate ``q0 + k d``.
+        The ray state is kept as rows of one (8, m) tensor (contiguous rows vectorize; one
+        gather compacts it) and every per-sample op writes into preallocated buffers.
         """
         dev = self.device
         v = self.voxel
         _, Y, Z = self.shape
-        dims = torch.as_tensor(self.shape, device=dev, dtype=torch.float32)
-        q0 = (o - self.origin.float()) / v
-        # slab test against the grid box [0, dims] -> sample range [k, k_end]
+        P, n = d.shape[1], d.shape[2]
+        N = P * n
+        # +1: the padded skip table starts one voxel before the grid
+        q0 = ((o.float() - self.origin.float()) / v).T[:, :, None] + 1.0  # (3, P, 1)
+        dims = torch.as_tensor(self.shape, device=dev, dtype=torch.float32)[:, None, None]
+        # slab test against the (unpadded) grid box [1, dims + 1] -> sample range [k, k_end]
         inv = 1.0 / torch.where(d.abs() < 1e-12, torch.full_like(d, 1e-12), d)
-        a = -q0 * inv
-        b = (dims - q0) * inv
-        k = torch.ceil(torch.minimum(a, b).amax(1).clamp_min(0.0)).clamp_min(1.0)
-        k_end = torch.floor(torch.maximum(a, b).amin(1))
+        a = (1.0 - q0) * inv
+        b = (dims + 1.0 - q0) * inv
+        k = torch.minimum(a, b).amax(0).clamp_min_(0.0).ceil_().clamp_min_(1.0).reshape(N)
+        k_end = torch.maximum(a, b).amin(0).floor_().reshape(N)
         if max_range is not None:
-            k_end = k_end.clamp_max(math.floor(float(max_range) / v))
-        n = o.shape[0]
-        t_hit = torch.full((n,), float("nan"), dtype=torch.float64, device=dev)
-        vox_hit = torch.full((n,), -1, dtype=torch.int64, device=dev)
+            k_end.clamp_max_(math.floor(float(max_range) / v))
+        t_hit = torch.full((N,), float("nan"), dtype=torch.float64, device=dev)
         active = (k <= k_end).nonzero(as_tuple=True)[0]
-        qa, da, k, k_end = q0[active], d[active], k[active], k_end[active]
-        strides = torch.as_tensor([(Y + 2) * (Z + 2), Z + 2, 1], device=dev, dtype=torch.float32)
-        offset = float(strides.sum())  # the padded table starts one voxel before the grid
+        if active.numel() == 0:
+            return t_hit
+        state = torch.empty((8, N), dtype=torch.float32, device=dev)
+        state[0:3] = q0.expand(3, P, n).reshape(3, N)
+        state[3:6] = d.reshape(3, N)
+        state[6] = k
+        state[7] = k_end
+        state = state.index_select(1, active)
+        sy, sx = float(Z + 2), float((Y + 2) * (Z + 2))
         skip = self._skip_padded
-        # Rays that finish keep iterating harmlessly (a hit has skip 0, so its k stays put)
-        # until at least half of the batch is done; then the batch is compacted.
-        while active.numel():
-            # k never passes k_end + 1, so a sample is at most one voxel outside the grid:
-            # inside the padded table without clamping
-            q = torch.addcmul(qa, da, k[:, None]).floor_()
-            flat = torch.addmv(torch.full_like(k, offset), q, strides).to(torch.int64)
-            s = skip.index_select(0, flat)
-            hit = (s == 0) & (k <= k_end)
-            k += s
-            done = hit | (k > k_end)
-            torch.minimum(k, k_end + 1.0, out=k)
+        buf = torch.empty(active.numel(), dtype=torch.float32, device=dev)
+        flat = torch.empty_like(buf)
+        idx = torch.empty(active.numel(), dtype=torch.int32, device=dev)
+        # Rays that finish keep iterating harmlessly (a hit has skip 0, so its k stays put;
+        # an exit is clamped to k_end + 1, at most one voxel outside the grid: inside the
+        # padded table) until a quarter of the batch is done; then the batch is compacted.
+        while True:
+            m = state.shape[1]
+            kk, ke = state[6], state[7]
+            b0, fl, ix = buf[:m], flat[:m], idx[:m]
+            torch.addcmul(state[0], state[3], kk, out=b0).floor_()
+            torch.mul(b0, sx, out=fl)
+            torch.addcmul(state[1], state[4], kk, out=b0).floor_()
+            fl.add_(b0, alpha=sy)
+            torch.addcmul(state[2], state[5], kk, out=b0).floor_()
+            fl.add_(b0)
+            ix.copy_(fl)
+            s = skip.index_select(0, ix)
+            hit = (s == 0) & (kk <= ke)
+            kk.add_(s)
+            done = hit | (kk > ke)
+            torch.minimum(kk, ke + 1.0, out=kk)
             n_done = int(done.sum())
-            if 2 * n_done >= done.numel() or n_done == done.numel():
-                idx = done.nonzero(as_tuple=True)[0]
-                h = idx[hit[idx]]
-                t_hit[active[h]] = (k[h] * v).double()
-                vox_hit[active[h]] = self._unpad(flat[h])
+            if 4 * n_done >= m or n_done == m:
+                h = hit.nonzero(as_tuple=True)[0]
+                t_hit[active[h]] = (kk[h] * v).double()
                 keep = (~done).nonzero(as_tuple=True)[0]
-                active, qa, da, k, k_end = active[keep], qa[keep], da[keep], k[keep], k_end[keep]
-        return t_hit, vox_hit
+                if keep.numel() == 0:
+                    return t_hit
+                active = active[keep]
+                state = state.index_select(1, keep)
 
-    def _unpad(self, flat_padded: torch.Tensor) -> torch.Tensor:
-        """Flat index in the padded skip table -> flat index in the grid."""
-        _, Y, Z = self.shape
-        i = flat_padded // ((Y + 2) * (Z + 2)) - 1
-        j = (flat_padded // (Z + 2)) % (Y + 2) - 1
-        c = flat_padded % (Z + 2) - 1
-        return (i * Y + j) * Z + c
-
-    def _refine(self, o, d, t_hit, vox_hit):
+    def _refine(self, os_: torch.Tensor, ds: torch.Tensor, t1: torch.Tensor) -> torch.Tensor:
         """Sub-voxel depth: the first point of ``(t_k - v, t_k]`` inside an occupied voxel.
 
         The segment between the last free and the first occupied sample crosses at most one
         grid plane per axis; it is cut at those crossings and the first piece whose voxel is
         occupied gives the depth (its start).
         """
-        sel = (vox_hit >= 0).nonzero(as_tuple=True)[0]
-        if sel.numel() == 0:
-            return t_hit
         v = self.voxel
         _, Y, Z = self.shape
         dims = torch.as_tensor(self.shape, device=self.device)
-        os_, ds = o[sel], d[sel]
-        t1 = t_hit[sel]
         t0 = t1 - v
         q0 = (os_ + t0[:, None] * ds - self.origin) / v
         q1 = (os_ + t1[:, None] * ds - self.origin) / v
@@ -199,9 +211,7 @@ class DepthRenderer:
         flat = (ijk[..., 0] * Y + ijk[..., 1]) * Z + ijk[..., 2]
         occ = (self._skip[flat] == 0) & inside & (ends > starts)
         first = torch.where(occ.any(1), occ.to(torch.int8).argmax(1), starts.shape[1] - 1)
-        out = t_hit.clone()
-        out[sel] = starts.gather(1, first[:, None])[:, 0]
-        return out
+        return starts.gather(1, first[:, None])[:, 0]
 
 
 def render_depth(
