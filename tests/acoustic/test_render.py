@@ -124,3 +124,62 @@ def test_matches_brute_force_sampling():
     hit[ok] = occ[tuple(ijk[ok].T)]
     first = np.where(hit.any(0), (hit.argmax(0) + 1) * V, np.nan)
     np.testing.assert_allclose(d.reshape(-1), first, atol=1e-5)
+
+
+def test_box_skip_table_never_jumps_over_occupied():
+    """Random rays from random free voxels: no sample skipped by the table is occupied."""
+    from sonar_mast3r.acoustic.render import box_skip_table
+
+    rng = np.random.default_rng(5)
+    occ = rng.random((24, 24, 24)) > 0.995
+    s = box_skip_table(occ)
+    assert np.all(s[occ] == 0) and np.all(s[~occ] >= 1)
+    assert np.all(s >= skip_table(occ))  # the cube gap is never below D - sqrt(3)
+    p = rng.uniform(0, 24, (20000, 3))
+    d = rng.normal(size=(20000, 3))
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    c = np.floor(p).astype(int)
+    steps = s[tuple(c.T)].astype(int)
+    free = steps > 0
+    p, d, steps = p[free], d[free], np.minimum(steps[free], 30)
+    j = np.arange(1, 30)[:, None]
+    q = np.floor(p[None] + j[..., None] * d[None]).astype(int)  # (29, M, 3)
+    inside = np.all((q >= 0) & (q < 24), axis=-1)
+    hit = np.zeros(inside.shape, bool)
+    hit[inside] = occ[tuple(q[inside].T)]
+    skipped = j < steps[None]
+    assert not np.any(hit & skipped)
+    assert (steps > 1).mean() > 0.5  # the test exercises real skips
+
+
+@pytest.mark.parametrize("density", [0.01, 0.03, 0.2])
+def test_matches_plain_marching_random_grid(density):
+    """Empty-space skipping gives exactly the plain ``t_k = k v`` march (and its refinement)."""
+    rng = np.random.default_rng(int(density * 1000))
+    occ = rng.random((36, 30, 24)) < density
+    grid = OccupancyGrid(occ, ORIGIN.copy(), V)
+    cam = PinholeCamera(40, 30, 20.0, 20.0, 19.5, 14.5)
+    T = looking_down(0.3)
+    T[:3, :3] = T[:3, :3] @ np.array(
+        [[np.cos(0.7), 0, np.sin(0.7)], [0, 1, 0], [-np.sin(0.7), 0, np.cos(0.7)]]
+    )
+    T[:3, 3] = [-0.4, 0.2, 0.3]  # inside the grid
+    r = DepthRenderer(grid, cam)
+    d = r.render(T).numpy().reshape(-1)
+    # plain march in float32 like the renderer: every sample k = 1, 2, ... tested
+    rays = torch.matmul(
+        torch.as_tensor(T[:3, :3]).float(), cam.rays(dtype=torch.float64).reshape(-1, 3).float().T
+    ).T.numpy()
+    q0 = ((T[:3, 3] - ORIGIN) / V).astype(np.float32) + np.float32(1.0)
+    k = np.arange(1, 120, dtype=np.float32)[:, None, None]
+    ijk = np.floor(q0 + k * rays[None]).astype(int) - 1
+    ok = np.all((ijk >= 0) & (ijk < occ.shape), axis=-1)
+    hit = np.zeros(ok.shape, bool)
+    hit[ok] = occ[tuple(ijk[ok].T)]
+    first = np.where(hit.any(0), (hit.argmax(0) + 1) * np.float32(V), np.nan)
+    assert np.isfinite(first).mean() > 0.05
+    np.testing.assert_array_equal(np.isnan(d), np.isnan(first))
+    np.testing.assert_allclose(d, first, rtol=0, atol=1e-6)
+    sub = r.render(T, subvoxel=True).numpy().reshape(-1)
+    hitm = np.isfinite(d)
+    assert np.all(sub[hitm] <= d[hitm] + 1e-6) and np.all(sub[hitm] > d[hitm] - V - 1e-6)

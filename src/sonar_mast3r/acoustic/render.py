@@ -43,6 +43,29 @@ def skip_table(occupied: np.ndarray) -> np.ndarray:
     return skip.astype(np.int16)
 
 
+def box_skip_table(occupied: np.ndarray) -> np.ndarray:
+    """Like :func:`skip_table` but from the distance between voxel *cubes*, not centres.
+
+    A sample in free voxel ``c`` that advances ``s`` steps passes points within ``s - 1``
+    voxels of itself, i.e. within ``s - 1`` of the cube ``c``. So ``s`` is safe while
+    ``s - 1`` is below the gap between cube ``c`` and the nearest occupied cube, which is the
+    centre distance from ``c`` to the occupied set dilated by one voxel (3x3x3). This gap is
+    never below ``D - sqrt(3)``, so the table skips at least as far as :func:`skip_table`.
+    0 for occupied voxels, else ``max(1, floor(gap - 1e-3) + 1)``; int16 (X, Y, Z).
+    """
+    from scipy.ndimage import binary_dilation, distance_transform_edt
+
+    occ = np.asarray(occupied, dtype=bool)
+    if not occ.any():
+        return np.full(occ.shape, np.iinfo(np.int16).max, dtype=np.int16)
+    grown = binary_dilation(occ, structure=np.ones((3, 3, 3), bool))
+    gap = distance_transform_edt(~grown)
+    # 1e-3 voxel margin: float32 sample positions may sit a hair past a cube face
+    skip = np.maximum(1, np.floor(gap - 1e-3) + 1).clip(max=np.iinfo(np.int16).max)
+    skip[occ] = 0
+    return skip.astype(np.int16)
+
+
 class DepthRenderer:
     """Renders ray-length (or z) depth from one occupancy grid for one camera model.
 
@@ -64,7 +87,7 @@ class DepthRenderer:
         self.voxel = float(grid.voxel_size)
         self.shape = tuple(int(s) for s in grid.shape)
         self.origin = torch.as_tensor(np.asarray(grid.origin, dtype=np.float64), device=dev)
-        table = skip_table(grid.occupied)
+        table = box_skip_table(grid.occupied)
         self._skip = torch.as_tensor(table.reshape(-1), device=dev)
         # one free voxel (skip 1) around the grid so clamped sample indices need no test
         padded = np.pad(table, 1, constant_values=1).astype(np.float32)
@@ -130,24 +153,29 @@ class DepthRenderer:
         # +1: the padded skip table starts one voxel before the grid
         q0 = ((o.float() - self.origin.float()) / v).T[:, :, None] + 1.0  # (3, P, 1)
         dims = torch.as_tensor(self.shape, device=dev, dtype=torch.float32)[:, None, None]
+        state = torch.empty((8, P, n), dtype=torch.float32, device=dev)
+        state[0:3] = q0
+        state[3:6] = d
+        k, k_end = state[6], state[7]
         # slab test against the (unpadded) grid box [1, dims + 1] -> sample range [k, k_end]
-        inv = 1.0 / torch.where(d.abs() < 1e-12, torch.full_like(d, 1e-12), d)
+        inv = torch.where(d.abs() < 1e-12, 1e-12, d).reciprocal_()
         a = (1.0 - q0) * inv
         b = (dims + 1.0 - q0) * inv
-        k = torch.minimum(a, b).amax(0).clamp_min_(0.0).ceil_().clamp_min_(1.0).reshape(N)
-        k_end = torch.maximum(a, b).amin(0).floor_().reshape(N)
+        torch.amax(torch.minimum(a, b), 0, out=k)
+        k.clamp_min_(0.0).ceil_().clamp_min_(1.0)
+        torch.amin(torch.maximum(a, b), 0, out=k_end).floor_()
         if max_range is not None:
             k_end.clamp_max_(math.floor(float(max_range) / v))
+        state = state.reshape(8, N)
         t_hit = torch.full((N,), float("nan"), dtype=torch.float64, device=dev)
-        active = (k <= k_end).nonzero(as_tuple=True)[0]
-        if active.numel() == 0:
-            return t_hit
-        state = torch.empty((8, N), dtype=torch.float32, device=dev)
-        state[0:3] = q0.expand(3, P, n).reshape(3, N)
-        state[3:6] = d.reshape(3, N)
-        state[6] = k
-        state[7] = k_end
-        state = state.index_select(1, active)
+        live = state[6] <= state[7]
+        if bool(live.all()):
+            active = torch.arange(N, device=dev)
+        else:
+            active = live.nonzero(as_tuple=True)[0]
+            if active.numel() == 0:
+                return t_hit
+            state = state.index_select(1, active)
         sy, sx = float(Z + 2), float((Y + 2) * (Z + 2))
         skip = self._skip_padded
         buf = torch.empty(active.numel(), dtype=torch.float32, device=dev)
@@ -172,10 +200,10 @@ class DepthRenderer:
             kk.add_(s)
             done = hit | (kk > ke)
             torch.minimum(kk, ke + 1.0, out=kk)
-            n_done = int(done.sum())
+            n_done = int(done.count_nonzero())
             if 4 * n_done >= m or n_done == m:
-                h = hit.nonzero(as_tuple=True)[0]
-                t_hit[active[h]] = (kk[h] * v).double()
+                # every active ray's current answer; rays still marching are written again
+                t_hit[active] = torch.where(hit, kk * v, float("nan")).double()
                 keep = (~done).nonzero(as_tuple=True)[0]
                 if keep.numel() == 0:
                     return t_hit
