@@ -30,7 +30,7 @@ class BenchmarkConfig(BaseModel):
     checkpoint: Path | None = None
     seed: int = 0
     presets: tuple[str, ...] = tuple("ABCDEFGH")
-    quick: bool = Field(False, description="demo-sized scene (3 objects, 5 Hz camera)")
+    quick: bool = Field(False, description="the demo's scene (3 objects, 3 Hz camera)")
     device: str = "auto"
     camera_rate_hz: float = Field(2.0, gt=0, description="camera rate of the full benchmark")
     sonar_frames: int = Field(200, gt=0)
@@ -236,7 +236,7 @@ def run_turbidity_benchmark(cfg: BenchmarkConfig, out: str | Path) -> list[Row]:
         series.setdefault(r.method, []).append((r.ntu, r.mean_size_error_pct, chamfer))
     plot_turbidity(series, out / "turbidity.png")
     scene = (
-        "demo (3 objects, 5 Hz camera)"
+        f"demo ({len(DemoConfig().objects)} objects, {DemoConfig().camera_rate_hz:g} Hz camera)"
         if cfg.quick
         else f"10 objects, {cfg.camera_rate_hz:g} Hz camera"
     )

@@ -181,7 +181,7 @@ def plot_turbidity(
         ax.grid(alpha=0.3)
         ax.set_ylim(bottom=0)
     axes[0].legend(fontsize=8)
-    fig.suptitle(title + "  (x on the axis: no reconstruction)")
+    fig.suptitle(title + "  (x on the axis: no value: no reconstruction or no object found)")
     _save(fig, path)
     return path
 
