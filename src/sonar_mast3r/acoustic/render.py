@@ -178,28 +178,34 @@ class DepthRenderer:
             state = state.index_select(1, active)
         sy, sx = float(Z + 2), float((Y + 2) * (Z + 2))
         skip = self._skip_padded
-        buf = torch.empty(active.numel(), dtype=torch.float32, device=dev)
+        state[7] += 1.0  # row 7 from here on: k_stop = k_end + 1
+        m0 = state.shape[1]
+        buf = torch.empty(m0, dtype=torch.float32, device=dev)
         flat = torch.empty_like(buf)
-        idx = torch.empty(active.numel(), dtype=torch.int32, device=dev)
-        # Rays that finish keep iterating harmlessly (a hit has skip 0, so its k stays put;
-        # an exit is clamped to k_end + 1, at most one voxel outside the grid: inside the
-        # padded table) until a quarter of the batch is done; then the batch is compacted.
+        sk = torch.empty_like(buf)
+        idx = torch.empty(m0, dtype=torch.int32, device=dev)
+        # Rays that finish keep stepping harmlessly (a hit has skip 0, so its k stays put;
+        # an exit is clamped to k_stop, at most one voxel outside the grid: inside the padded
+        # table). Two steps run between the checks for finished rays; once a quarter of the
+        # batch is done, the batch is compacted.
         while True:
             m = state.shape[1]
-            kk, ke = state[6], state[7]
-            b0, fl, ix = buf[:m], flat[:m], idx[:m]
-            torch.addcmul(state[0], state[3], kk, out=b0).floor_()
-            torch.mul(b0, sx, out=fl)
-            torch.addcmul(state[1], state[4], kk, out=b0).floor_()
-            fl.add_(b0, alpha=sy)
-            torch.addcmul(state[2], state[5], kk, out=b0).floor_()
-            fl.add_(b0)
-            ix.copy_(fl)
-            s = skip.index_select(0, ix)
-            hit = (s == 0) & (kk <= ke)
-            kk.add_(s)
-            done = hit | (kk > ke)
-            torch.minimum(kk, ke + 1.0, out=kk)
+            kk, ks = state[6], state[7]
+            b0, fl, ix, s = buf[:m], flat[:m], idx[:m], sk[:m]
+            for _ in range(2):
+                torch.addcmul(state[0], state[3], kk, out=b0).floor_()
+                torch.mul(b0, sx, out=fl)
+                torch.addcmul(state[1], state[4], kk, out=b0).floor_()
+                fl.add_(b0, alpha=sy)
+                torch.addcmul(state[2], state[5], kk, out=b0).floor_()
+                fl.add_(b0)
+                ix.copy_(fl)
+                torch.index_select(skip, 0, ix, out=s)
+                kk.add_(s)
+                torch.minimum(kk, ks, out=kk)
+            # s is the skip at the last sample tested, which is at k (hit) or before it
+            hit = (s == 0) & (kk < ks)
+            done = hit | (kk >= ks)
             n_done = int(done.count_nonzero())
             if 4 * n_done >= m or n_done == m:
                 # every active ray's current answer; rays still marching are written again
