@@ -2,7 +2,8 @@
 
 Prints frames/s (carving only: preprocessing + voxel update, file loading excluded) for the
 ``exact`` and ``reference`` modes at 5 cm and 1 cm, on CPU with 1 and 2 threads and on CUDA
-when available, then the time to render a 512x384 acoustic depth image from the 5 cm grid.
+when available, then the time to render a 512x384 acoustic depth image from the 5 cm grid
+(CPU with 1 and 2 threads: wall clock and CPU time of this process).
 
 Besides wall-clock frames/s it prints frames per CPU-second of this process, which stays
 meaningful when other jobs share the machine.
@@ -97,26 +98,33 @@ def main() -> None:
     cam = ds.optical.camera.scaled(512, 384)
     T = ds.optical.frames[0].pose
     for device in devices:
-        r = DepthRenderer(grid5, cam, device=device)
-        r.render(T)
-        times = []
-        for _ in range(10):
-            if device == "cuda":
-                torch.cuda.synchronize()
+        for threads in [1, 2] if device == "cpu" else [None]:
+            if threads:
+                torch.set_num_threads(threads)
+            r = DepthRenderer(grid5, cam, device=device)
+            r.render(T)
+            times, cpu_times = [], []
+            for _ in range(10):
+                if device == "cuda":
+                    torch.cuda.synchronize()
+                t1, c1 = time.perf_counter(), time.process_time()
+                d = r.render(T)
+                if device == "cuda":
+                    torch.cuda.synchronize()
+                times.append(time.perf_counter() - t1)
+                cpu_times.append(time.process_time() - c1)
             t1 = time.perf_counter()
-            d = r.render(T)
-            if device == "cuda":
-                torch.cuda.synchronize()
-            times.append(time.perf_counter() - t1)
-        t1 = time.perf_counter()
-        render_depth(grid5, cam, T, device=device)
-        once = time.perf_counter() - t1
-        valid = float(torch.isfinite(d).float().mean())
-        print(
-            f"depth render 512x384 from the 5 cm grid on {device}: median "
-            f"{np.median(times) * 1e3:.1f} ms per frame with a DepthRenderer, "
-            f"{once * 1e3:.1f} ms for a one-off render_depth ({valid:.0%} pixels hit)"
-        )
+            render_depth(grid5, cam, T, device=device)
+            once = time.perf_counter() - t1
+            valid = float(torch.isfinite(d).float().mean())
+            label = f"{device}" + (f" x{threads}" if threads else "")
+            print(
+                f"depth render 512x384 from the 5 cm grid on {label}: median "
+                f"{np.median(times) * 1e3:.1f} ms per frame with a DepthRenderer "
+                f"({np.median(cpu_times) * 1e3:.1f} ms CPU time), "
+                f"{once * 1e3:.1f} ms for a one-off render_depth ({valid:.0%} pixels hit)"
+            )
+    torch.set_num_threads(2)
 
 
 if __name__ == "__main__":

@@ -152,8 +152,9 @@ def test_box_skip_table_never_jumps_over_occupied():
     assert (steps > 1).mean() > 0.5  # the test exercises real skips
 
 
+@pytest.mark.parametrize("cam_pos", [(-0.4, 0.2, 0.3), (-1.6, 0.1, 0.3)], ids=["in", "out"])
 @pytest.mark.parametrize("density", [0.01, 0.03, 0.2])
-def test_matches_plain_marching_random_grid(density):
+def test_matches_plain_marching_random_grid(density, cam_pos):
     """Empty-space skipping gives exactly the plain ``t_k = k v`` march (and its refinement)."""
     rng = np.random.default_rng(int(density * 1000))
     occ = rng.random((36, 30, 24)) < density
@@ -163,7 +164,7 @@ def test_matches_plain_marching_random_grid(density):
     T[:3, :3] = T[:3, :3] @ np.array(
         [[np.cos(0.7), 0, np.sin(0.7)], [0, 1, 0], [-np.sin(0.7), 0, np.cos(0.7)]]
     )
-    T[:3, 3] = [-0.4, 0.2, 0.3]  # inside the grid
+    T[:3, 3] = cam_pos  # inside the grid, or outside: rays enter it through the slab test
     r = DepthRenderer(grid, cam)
     d = r.render(T).numpy().reshape(-1)
     # plain march in float32 like the renderer: every sample k = 1, 2, ... tested
@@ -171,7 +172,7 @@ def test_matches_plain_marching_random_grid(density):
         torch.as_tensor(T[:3, :3]).float(), cam.rays(dtype=torch.float64).reshape(-1, 3).float().T
     ).T.numpy()
     q0 = ((T[:3, 3] - ORIGIN) / V).astype(np.float32) + np.float32(1.0)
-    k = np.arange(1, 120, dtype=np.float32)[:, None, None]
+    k = np.arange(1, 160, dtype=np.float32)[:, None, None]
     ijk = np.floor(q0 + k * rays[None]).astype(int) - 1
     ok = np.all((ijk >= 0) & (ijk < occ.shape), axis=-1)
     hit = np.zeros(ok.shape, bool)

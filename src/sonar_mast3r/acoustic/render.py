@@ -169,9 +169,8 @@ class DepthRenderer:
         state = state.reshape(8, N)
         t_hit = torch.full((N,), float("nan"), dtype=torch.float64, device=dev)
         live = state[6] <= state[7]
-        if bool(live.all()):
-            active = torch.arange(N, device=dev)
-        else:
+        active = None  # None: all N rays, in order (the usual case with the camera in the grid)
+        if not bool(live.all()):
             active = live.nonzero(as_tuple=True)[0]
             if active.numel() == 0:
                 return t_hit
@@ -209,11 +208,15 @@ class DepthRenderer:
             n_done = int(done.count_nonzero())
             if 4 * n_done >= m or n_done == m:
                 # every active ray's current answer; rays still marching are written again
-                t_hit[active] = torch.where(hit, kk * v, float("nan")).double()
+                res = torch.where(hit, kk * v, float("nan")).double()
+                if active is None:
+                    t_hit.copy_(res)
+                else:
+                    t_hit[active] = res
                 keep = (~done).nonzero(as_tuple=True)[0]
                 if keep.numel() == 0:
                     return t_hit
-                active = active[keep]
+                active = keep if active is None else active[keep]
                 state = state.index_select(1, keep)
 
     def _refine(self, os_: torch.Tensor, ds: torch.Tensor, t1: torch.Tensor) -> torch.Tensor:
