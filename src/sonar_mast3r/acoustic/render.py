@@ -185,7 +185,7 @@ class DepthRenderer:
         idx = torch.empty(m0, dtype=torch.int32, device=dev)
         # Rays that finish keep stepping harmlessly (a hit has skip 0, so its k stays put;
         # an exit is clamped to k_stop, at most one voxel outside the grid: inside the padded
-        # table). Two steps run between the checks for finished rays; once a quarter of the
+        # table). Two steps run between the checks for finished rays; once half of the
         # batch is done, the batch is compacted.
         while True:
             m = state.shape[1]
@@ -206,7 +206,7 @@ class DepthRenderer:
             hit = (s == 0) & (kk < ks)
             done = hit | (kk >= ks)
             n_done = int(done.count_nonzero())
-            if 4 * n_done >= m or n_done == m:
+            if 2 * n_done >= m or n_done == m:
                 # every active ray's current answer; rays still marching are written again
                 res = torch.where(hit, kk * v, float("nan")).double()
                 if active is None:
