@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 
 import pytest
@@ -11,31 +10,15 @@ from safetensors.torch import load_file
 
 from sonar_mast3r.errors import ConfigError, DeviceError
 from sonar_mast3r.models.base import PairPrediction, PointmapModel
-from sonar_mast3r.models.mast3r import Mast3rBackend, load_model
+from sonar_mast3r.models.mast3r import Mast3rBackend
+from tests.models.mast3r_helpers import TOL, rel_err
 
-TOL = 2e-5
-
-
-def rel_err(a: torch.Tensor, b: torch.Tensor) -> float:
-    assert a.shape == b.shape, (a.shape, b.shape)
-    return ((a.double() - b.double()).abs().max() / b.double().abs().max()).item()
-
-
-@pytest.fixture(scope="module", autouse=True)
-def _one_thread():
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
+pytestmark = pytest.mark.usefixtures("one_thread")
 
 
 @pytest.fixture(scope="module")
-def fx(shared_dir: Path):
-    root = shared_dir / "fixtures" / "mast3r_tiny"
-    if not root.is_dir():
-        pytest.skip("mast3r_tiny fixture not available")
-    cfg = json.loads((root / "config.json").read_text())
-    model = load_model(root / "model.safetensors", config=cfg)
+def fx(tiny):
+    root, model = tiny
     return (
         model,
         load_file(root / "inputs_pairA.safetensors"),

@@ -6,41 +6,17 @@ lands near 2e-6; a wrong LayerNorm eps gives ~1e-4, see the fixture README).
 
 from __future__ import annotations
 
-import json
-from pathlib import Path
-
 import pytest
 import torch
 from safetensors.torch import load_file
 
-from sonar_mast3r.models.mast3r import EncoderOutput, load_model
+from sonar_mast3r.models.mast3r import EncoderOutput
 from sonar_mast3r.models.mast3r.rope import apply_rope, rope_tables
+from tests.models.mast3r_helpers import TOL, rel_err
 
-TOL = 2e-5
 KEYS = ("pts3d", "conf", "desc", "desc_conf")
 
-
-def rel_err(a: torch.Tensor, b: torch.Tensor) -> float:
-    assert a.shape == b.shape, (a.shape, b.shape)
-    return ((a.double() - b.double()).abs().max() / b.double().abs().max()).item()
-
-
-@pytest.fixture(scope="module", autouse=True)
-def _one_thread():
-    # Tiny tensors gain nothing from threads, and on a busy 2-core host OpenMP waits dominate.
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
-
-
-@pytest.fixture(scope="module")
-def tiny(shared_dir: Path):
-    root = shared_dir / "fixtures" / "mast3r_tiny"
-    if not root.is_dir():
-        pytest.skip("mast3r_tiny fixture not available")
-    cfg = json.loads((root / "config.json").read_text())
-    return root, load_model(root / "model.safetensors", config=cfg, device="cpu")
+pytestmark = pytest.mark.usefixtures("one_thread")
 
 
 def _asym_errors(model, inp, ref) -> dict[str, float]:
