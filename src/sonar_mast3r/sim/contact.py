@@ -21,24 +21,7 @@ def contact_sheet(
     if dataset.optical is not None and dataset.optical.frames:
         fr = dataset.optical.frames
         idx = np.linspace(0, len(fr) - 1, min(n_camera, len(fr))).round().astype(int)
-        tiles = [fr[i].image for i in idx]
-        w = width // len(tiles)
-        h = round(w * tiles[0].shape[0] / tiles[0].shape[1])
-        row = np.concatenate(
-            [cv2.resize(t, (w, h), interpolation=cv2.INTER_AREA) for t in tiles], 1
-        )
-        for k, i in enumerate(idx):
-            cv2.putText(
-                row,
-                f"cam {i}",
-                (k * w + 6, 18),
-                cv2.FONT_HERSHEY_SIMPLEX,
-                0.5,
-                (255, 255, 0),
-                1,
-                cv2.LINE_AA,
-            )
-        rows.append(row)
+        rows.append(_labelled_row([fr[i].image for i in idx], idx, "cam", width))
     if dataset.acoustic is not None and dataset.acoustic.frames:
         fr = dataset.acoustic.frames
         g = dataset.acoustic.geometry
@@ -48,21 +31,7 @@ def contact_sheet(
             img = fr[i].image
             fan = polar_to_fan(img, g) if g.layout == "polar" else img
             fans.append(np.repeat(np.asarray(fan, np.uint8)[..., None], 3, -1))
-        w = width // len(fans)
-        h = round(w * fans[0].shape[0] / fans[0].shape[1])
-        row = np.concatenate([cv2.resize(f, (w, h), interpolation=cv2.INTER_AREA) for f in fans], 1)
-        for k, i in enumerate(idx):
-            cv2.putText(
-                row,
-                f"sonar {i}",
-                (k * w + 6, 18),
-                cv2.FONT_HERSHEY_SIMPLEX,
-                0.5,
-                (255, 255, 0),
-                1,
-                cv2.LINE_AA,
-            )
-        rows.append(row)
+        rows.append(_labelled_row(fans, idx, "sonar", width))
     if not rows:
         return np.zeros((32, width, 3), np.uint8)
     W = max(r.shape[1] for r in rows)
@@ -93,3 +62,24 @@ def write_contact_sheet(dataset: Dataset, path: str | Path, **kwargs) -> Path:
     path = Path(path)
     write_bytes(path, buf.tobytes())
     return path
+
+
+def _labelled_row(tiles: list[np.ndarray], idx: np.ndarray, label: str, width: int) -> np.ndarray:
+    """Resize RGB tiles to one row ``width`` wide, each captioned ``"{label} {frame index}"``."""
+    import cv2
+
+    w = width // len(tiles)
+    h = round(w * tiles[0].shape[0] / tiles[0].shape[1])
+    row = np.concatenate([cv2.resize(t, (w, h), interpolation=cv2.INTER_AREA) for t in tiles], 1)
+    for k, i in enumerate(idx):
+        cv2.putText(
+            row,
+            f"{label} {i}",
+            (k * w + 6, 18),
+            cv2.FONT_HERSHEY_SIMPLEX,
+            0.5,
+            (255, 255, 0),
+            1,
+            cv2.LINE_AA,
+        )
+    return row
