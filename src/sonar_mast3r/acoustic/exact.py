@@ -30,7 +30,7 @@ import numpy as np
 import torch
 
 from sonar_mast3r.acoustic.geometry import cartesian_to_polar_maps
-from sonar_mast3r.acoustic.preprocess import row_thresholds
+from sonar_mast3r.acoustic.preprocess import thresholds_from_row_stats
 from sonar_mast3r.io.sonar import SonarGeometry
 
 #: Upper bound on voxels evaluated in one vectorized chunk (memory vs. per-op overhead).
@@ -92,13 +92,18 @@ class ExactCarver:
         self.hr, self.sb = hr, sb
         self.Nc = self.N // sb
         wb = np.floor(hb / sb + 0.5).astype(np.int64)
-        # rows sharing a half-width form runs (it shrinks with range): one sliced difference of
-        # the row-wise cumulative sum per run gives "any return within +-w columns"
-        edges = np.flatnonzero(np.diff(wb)) + 1
-        starts = np.concatenate(([0], edges))
+        # rows sharing a half-width form runs (it shrinks with range); rows nearer than the
+        # minimum range are never looked up (one row of slack for the float32 floor) and
+        # need no azimuth dilation
+        wb = np.minimum(wb, self.Nc)
+        first = min(max(0, math.floor(g.min_range / g.range_resolution) - 1), self.R - 1)
+        edges = np.flatnonzero(np.diff(wb[first:])) + 1 + first
+        starts = np.concatenate(([first], edges))
         stops = np.concatenate((edges, [self.R]))
         self._runs = [(int(a), int(b), int(wb[a])) for a, b in zip(starts, stops, strict=True)]
-        self._wmax = int(wb.max())
+        self._first_row = first
+        self._wmax = int(wb[first:].max())
+        self._work: dict = {}
 
         # frustum
         self.r_min = float(g.min_range)
@@ -123,45 +128,123 @@ class ExactCarver:
         self.extra = {"block_size": k, "footprint_halfwidth_bins": self.hr, "beam_pool": self.sb}
 
     # ---------------------------------------------------------------------------------------
+    def _workspace(self, bsz: int, dtype) -> dict:
+        """Host buffers of a batch size, reused across batches (fresh large arrays would
+        cost a page fault per 4 KiB on every batch)."""
+        key = (bsz, np.dtype(dtype).str)
+        ws = self._work.get(key)
+        if ws is None:
+            R, N, nc, W, hr = self.R, self.N, self.Nc, self._wmax, self.hr
+            n_px = self.geometry.cartesian_shape() if self._polar_idx is not None else (0, 0)
+            ws = {
+                "stack": np.zeros((bsz, n_px[0] * n_px[1] + 1), dtype=dtype),
+                "by_pixel": np.empty((R * N, bsz), dtype=dtype),
+                "polar": np.empty((bsz * R, N), dtype=dtype),
+                "sq": np.empty((bsz * R, N), dtype=np.uint16 if dtype == np.uint8 else dtype),
+                # range-major returns with W zero beams on both sides, and two work arrays
+                "ret": np.zeros((R + 2 * hr, bsz, nc + 2 * W), dtype=np.uint8),
+                "lev": np.zeros((2, (R + 2 * hr) * bsz, nc + 2 * W), dtype=np.uint8),
+                "out": np.zeros((R * bsz, nc), dtype=np.uint8),
+            }
+            self._work = {key: ws}  # one batch size at a time (the last batch may be short)
+        return ws
+
     def lookup_images(self, images: list[np.ndarray]) -> torch.Tensor:
-        """Footprint-dilated return images, bool (B, R, N / sb) (beams pooled by ``sb``)."""
-        dev = self.device
-        bsz = len(images)
+        """Footprint-dilated return images, bool (R, B, N / sb) (beams pooled by ``sb``).
+
+        Host side in C-speed numpy / OpenCV calls, each over the whole batch: the polar
+        gather runs on the frames-innermost transpose of the batch (one index lookup moves
+        every frame's pixel); row statistics are single row reductions; the output is
+        range-major, so that each run of rows sharing an azimuth width is one block, dilated
+        by doubling spans (O(log w) ORs per pixel).
+        """
+        import cv2
+
+        bsz, R, N, nc, W = len(images), self.R, self.N, self.Nc, self._wmax
+        dtype = np.uint8 if images[0].dtype == np.uint8 else np.float32
+        ws = self._workspace(bsz, dtype)
+        polar = ws["polar"]
         if self._polar_idx is not None:
-            buf = np.zeros(images[0].size + 1, dtype=images[0].dtype)
-            polar_np = np.empty((bsz, self.R * self.N), dtype=images[0].dtype)
-            for k, img in enumerate(images):  # C-speed gather per frame
-                buf[:-1] = img.reshape(-1)
-                np.take(buf, self._polar_idx, out=polar_np[k])
-            polar = torch.from_numpy(polar_np).reshape(bsz, self.R, self.N).to(dev)
+            stack = ws["stack"]  # the last column stays 0: bins outside the image read it
+            for k, img in enumerate(images):
+                stack[k, :-1] = img.reshape(-1)
+            by_pixel = ws["by_pixel"]
+            np.take(cv2.transpose(stack), self._polar_idx, axis=0, out=by_pixel, mode="clip")
+            cv2.transpose(by_pixel, dst=polar.reshape(bsz, R * N))
         else:
-            polar = torch.from_numpy(np.stack(images)).to(dev)
-        thr, gate = row_thresholds(polar, self.config.preprocess)
+            for k, img in enumerate(images):
+                polar[k * R : (k + 1) * R] = img
+        # per-row sums, sums of squares and maxima (exact; squares as row_thresholds rounds
+        # its norm**2)
+        sq = ws["sq"]
+        if dtype == np.uint8:
+            s1 = cv2.reduce(polar, 1, cv2.REDUCE_SUM, dtype=cv2.CV_32S).astype(np.float64)
+            np.copyto(sq, polar)  # widening copy + in-place square: the fastest numpy way
+            np.multiply(sq, sq, out=sq)
+            # float32 sums of integers are exact while the total stays below 2^24
+            s2 = cv2.reduce(sq, 1, cv2.REDUCE_SUM, dtype=cv2.CV_32F).astype(np.float64)
+            big = np.flatnonzero(s2 >= 2**24)
+            if big.size:
+                s2[big] = sq[big].sum(1, dtype=np.int64)
+        else:
+            s1 = polar.sum(1, dtype=np.float64)
+            s2 = np.einsum("ij,ij->i", polar, polar, dtype=np.float64)
+        row_max = torch.from_numpy(polar.reshape(bsz, R, N)).amax(2).float()
+        row_sq = torch.from_numpy(np.sqrt(s2).reshape(bsz, R)).float().square()
+        row_sum = torch.from_numpy(s1.reshape(bsz, R)).float()
+        thr, gate = thresholds_from_row_stats(row_sum, row_sq, row_max, N, self.config.preprocess)
         # thresholds are per row, so beams can be max-pooled before thresholding
         pooled = polar
         step = 1
         while step < self.sb:
-            pooled = torch.maximum(pooled[..., 0::2], pooled[..., 1::2])
+            pooled = np.maximum(pooled[:, 0::2], pooled[:, 1::2])
             step *= 2
-        if pooled.dtype == torch.uint8:
+        # thresholded straight into the range-major layout (R, B, nc), with hr zero rows
+        # before and after and W zero beams on each side
+        hr = self.hr
+        ret = ws["ret"]
+        dst = ret[hr : hr + R, :, W : W + nc].transpose(1, 0, 2).view(np.bool_)
+        src = pooled.reshape(bsz, R, nc)
+        if dtype == np.uint8:
             # value >= thr  <=>  value > ceil(thr) - 1; rows gated out get 255 (never exceeded)
             t8 = torch.ceil(thr).clamp(1, 256) - 1
-            t8 = torch.where(gate, t8, 255.0).to(torch.uint8)
-            ret = pooled > t8[:, :, None]
+            t8 = torch.where(gate, t8, 255.0).to(torch.uint8).numpy()
+            np.greater(src, t8[:, :, None], out=dst)
         else:
-            ret = (pooled >= thr[:, :, None]) & gate[:, :, None]
-        ret = _dilate_rows(ret, self.hr)
-        # azimuth dilation: cumulative sums padded so that any window is a plain slice
-        wm, nc = self._wmax, self.Nc
-        cs = torch.zeros((bsz, self.R, nc + 2 * wm + 1), dtype=torch.int16, device=dev)
-        torch.cumsum(ret, 2, dtype=torch.int16, out=cs[:, :, wm + 1 : wm + 1 + nc])
-        cs[:, :, wm + 1 + nc :] = cs[:, :, wm + nc : wm + 1 + nc]
-        out = torch.empty((bsz, self.R, nc), dtype=torch.bool, device=dev)
-        for a, b, w in self._runs:
-            hi = cs[:, a:b, wm + 1 + w : wm + 1 + w + nc]
-            lo = cs[:, a:b, wm - w : wm - w + nc]
-            torch.gt(hi, lo, out=out[:, a:b])
-        return out
+            t = torch.where(gate, thr, float("inf")).numpy()
+            np.greater_equal(src, t[:, :, None], out=dst)
+        lev = ws["lev"]
+        ncp = nc + 2 * W
+        cur, span, parity = ret.reshape(-1, bsz * ncp), 1, 0
+        if hr > 0:  # range dilation over +-hr rows of the same frame, by doubling spans
+            n = 2 * hr + 1
+            while 2 * span <= n:
+                nxt = lev[parity].reshape(-1, bsz * ncp)
+                np.bitwise_or(cur[:-span], cur[span:], out=nxt[:-span])
+                cur, span, parity = nxt, 2 * span, 1 - parity
+            nxt = lev[parity].reshape(-1, bsz * ncp)
+            np.bitwise_or(cur[:R], cur[n - span : n - span + R], out=nxt[:R])
+            cur, parity = nxt, 1 - parity
+        # azimuth dilation per run of rows sharing a half-width w, by doubling spans: level s
+        # holds the OR over s beams, and a window of n = 2w + 1 beams is the OR of two
+        # level-s entries (s the largest power of two <= n). Runs go from far (narrow) to
+        # near (wide), so each new level is only built over the rows still to come.
+        out = ws["out"]
+        cur, span = cur.reshape(-1, ncp)[: R * bsz], 1
+        first = self._first_row * bsz
+        for a, b, w in reversed(self._runs):
+            n = 2 * w + 1
+            while 2 * span <= n:
+                nxt = lev[parity]
+                rows = slice(first, b * bsz)
+                np.bitwise_or(cur[rows, :-span], cur[rows, span:], out=nxt[rows, :-span])
+                cur, span, parity = nxt, 2 * span, 1 - parity
+            lo = W - w
+            blk = slice(a * bsz, b * bsz)
+            np.bitwise_or(
+                cur[blk, lo : lo + nc], cur[blk, lo + n - span : lo + n - span + nc], out=out[blk]
+            )
+        return torch.from_numpy(out.view(np.bool_).reshape(R, bsz, nc)).to(self.device)
 
     def _keep_blocks(self, Rw: torch.Tensor, tw: torch.Tensor):
         """(frame, block) pairs whose block may intersect the frustum (conservative), and
@@ -206,7 +289,8 @@ class ExactCarver:
         occ = torch.zeros((nblocks, k**3), dtype=torch.int32, device=dev)
         obs8 = torch.zeros((nblocks, k**3), dtype=torch.uint8, device=dev)
         occ8 = torch.zeros((nblocks, k**3), dtype=torch.uint8, device=dev)
-        batch = min(self.config.batch_frames, 255)
+        # uint8 batch counts (< 256 frames) and float32-exact table indices (< 2^24)
+        batch = max(1, min(self.config.batch_frames, 255, ((1 << 24) - 1) // (self.R * self.Nc)))
         tan_fov = math.tan(min(self.half_fov, math.pi / 2 - 1e-9))
         wide = self.half_fov >= math.pi / 2
         tan2_ap = math.tan(self.half_ap) ** 2
@@ -228,7 +312,8 @@ class ExactCarver:
             occ8.zero_()
             guard = table.numel()
             table = torch.cat((table, table.new_zeros(1)))  # index ``guard`` reads False
-            fbase = (fr * (R_ * N_)).to(torch.float32)
+            fbase = (fr * N_).to(torch.float32)
+            row_stride = (sl.stop - sl.start) * N_
             for is_full in (False, True):
                 sel = (full == is_full).nonzero(as_tuple=True)[0]
                 for c0 in range(0, sel.numel(), per_chunk):
@@ -246,6 +331,7 @@ class ExactCarver:
                         rmax2,
                         R_,
                         N_,
+                        row_stride,
                         inv_dcol,
                         tests=not is_full,
                     )
@@ -269,6 +355,7 @@ class ExactCarver:
         rmax2,
         n_rows,
         n_cols,
+        row_stride,
         inv_dcol,
         tests: bool = True,
     ):
@@ -301,11 +388,11 @@ class ExactCarver:
             inside &= t1 <= h2
         else:  # the whole block is inside the frustum
             inside = torch.ones(sx.shape, dtype=torch.bool, device=sx.device)
-        # table index (float32 is exact below 2^24): (frame * R + row) * N + column
+        # table index (float32 is exact below 2^24): (row * B + frame) * N + column
         r2.sqrt_().mul_(self.inv_dr).floor_().clamp_(max=n_rows - 1)
         torch.atan2(sy, sx, out=t1)
         t1.add_(self.half_fov).mul_(inv_dcol).floor_().clamp_(0, n_cols - 1)
-        r2.mul_(n_cols).add_(t1).add_(fbase[:, None])
+        r2.mul_(row_stride).add_(t1).add_(fbase[:, None])
         idx = (torch.where(inside, r2, float(guard)) if tests else r2).to(torch.int32)
         hit = table.index_select(0, idx.reshape(-1)).reshape(K, -1)  # guard reads False
         return inside.view(torch.uint8), hit.view(torch.uint8)

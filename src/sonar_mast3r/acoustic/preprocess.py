@@ -98,20 +98,36 @@ def row_thresholds(
     Returns:
         thr float32 (B, R), gate bool (B, R).
     """
-    cfg = config or PreprocessConfig()
-    b, n_rows, n_beams = polar.shape
     x = polar.float()
+    return thresholds_from_row_stats(
+        x.sum(2),
+        torch.linalg.vector_norm(x, dim=2).square(),
+        polar.amax(2).float(),
+        polar.shape[2],
+        config,
+    )
+
+
+def thresholds_from_row_stats(
+    row_sum: torch.Tensor,
+    row_sq: torch.Tensor,
+    row_max: torch.Tensor,
+    n_beams: int,
+    config: PreprocessConfig | None = None,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """:func:`row_thresholds` from per-row statistics of the polar images: float32 (B, R)
+    sums, sums of squares and maxima over the ``n_beams`` beams of each row (callers that
+    gather the polar images themselves reduce them in the same pass)."""
+    cfg = config or PreprocessConfig()
+    b, n_rows = row_sum.shape
     e = min(cfg.empty_ranges, n_rows)
-    row_sum = x.sum(2)
-    row_sq = torch.linalg.vector_norm(x, dim=2).square()
-    row_max = polar.amax(2).float()
     bg_mean = row_sum[:, :e].sum(1) / (e * n_beams)
     bg_var = (row_sq[:, :e].sum(1) / (e * n_beams) - bg_mean**2).clamp_min(0.0)
     bg_std = bg_var.sqrt()
-    zero = torch.zeros((b, 1), dtype=x.dtype, device=x.device)
+    zero = torch.zeros((b, 1), dtype=torch.float64, device=row_sum.device)
     cs = torch.cat((zero, row_sum.double().cumsum(1)), 1)
     cs2 = torch.cat((zero, row_sq.double().cumsum(1)), 1)
-    r = torch.arange(n_rows, device=x.device)
+    r = torch.arange(n_rows, device=row_sum.device)
     lo = (r - cfg.range_window).clamp_min(0)
     hi = (r + cfg.range_window).clamp_max(n_rows)
     count = ((hi - lo) * n_beams).to(torch.float64)
