@@ -94,7 +94,7 @@ def execute(
         from sonar_mast3r.viz.rerun import RerunObserver
 
         observer = RerunObserver.from_spec(viz, grid=grid)
-    depth = GridDepth(grid, subvoxel=cfg.scale.subvoxel, max_range=cfg.scale.max_range, device=dev)
+    depth = GridDepth.from_config(grid, cfg.scale, device=dev)
     pipe = cfg.setup(model, depth, ds.optical.camera, device=dev)
     pipe.observer = observer
     frames = ds.optical.frames[:max_frames] if max_frames else ds.optical.frames

@@ -69,6 +69,12 @@ class ScaleConfig(_Cfg):
         1, ge=1, description="render D_A (and fit s_m) on every k-th pixel in u and v only"
     )
     subvoxel: bool = Field(False, description="acoustic render: sub-voxel entry depth")
+    acoustic_surface: Literal["occupancy", "ratio"] = Field(
+        "ratio",
+        description="D_A from the first occupied voxel (paper) or the first crossing of "
+        "ratio_level in the occupancy-ratio field (less biased; docs/fusion.md)",
+    )
+    ratio_level: float = Field(0.95, gt=0, le=1, description="occ/obs level of the ratio surface")
 
 
 class MatchingConfig(_Cfg):

@@ -56,9 +56,13 @@ STAGES = ("rectify", "encode", "acoustic", "predict", "scale", "match", "fuse", 
 
 
 class GridDepth:
-    """``F_D`` from an acoustic occupancy grid (via ``acoustic.render.DepthRenderer``).
+    """``F_D`` from an acoustic occupancy grid.
 
-    The renderer (rays + skip table) is built once per camera model and reused for every pose.
+    ``surface="occupancy"``: the paper's first occupied voxel along each ray
+    (``acoustic.render.DepthRenderer``); ``surface="ratio"``: the first crossing of ``level`` in
+    the trilinear occupancy-ratio field (``acoustic.surface``), less biased towards the camera.
+    A grid without observation counts (e.g. ground-truth occupancy) always uses ``occupancy``.
+    The renderer is built once per camera model and reused for every pose.
     """
 
     def __init__(
@@ -67,19 +71,49 @@ class GridDepth:
         *,
         subvoxel: bool = False,
         max_range: float | None = None,
+        surface: str = "occupancy",
+        level: float = 0.95,
         device: str | torch.device = "cpu",
     ) -> None:
+        if surface not in ("occupancy", "ratio"):
+            raise ValueError(f"surface must be 'occupancy' or 'ratio', got {surface!r}")
+        counts = grid.obs_count is not None and grid.occ_count is not None
+        if surface == "ratio" and not (counts and np.asarray(grid.obs_count).any()):
+            surface = "occupancy"
         self.grid = grid
         self.subvoxel = subvoxel
         self.max_range = max_range
+        self.surface = surface
+        self.level = level
         self.device = device
         self._renderer: Any = None
 
-    def __call__(self, camera: PinholeCamera, T_WC: np.ndarray) -> torch.Tensor:
-        from sonar_mast3r.acoustic.render import DepthRenderer
+    @classmethod
+    def from_config(cls, grid: Any, scale: Any, device: str | torch.device = "cpu") -> GridDepth:
+        """From a :class:`~sonar_mast3r.fusion.config.ScaleConfig` (``acoustic_surface`` etc.)."""
+        return cls(
+            grid,
+            subvoxel=scale.subvoxel,
+            max_range=scale.max_range,
+            surface=scale.acoustic_surface,
+            level=scale.ratio_level,
+            device=device,
+        )
 
+    def __call__(self, camera: PinholeCamera, T_WC: np.ndarray) -> torch.Tensor:
         if self._renderer is None or self._renderer.camera != camera:
-            self._renderer = DepthRenderer(self.grid, camera, device=self.device)
+            if self.surface == "ratio":
+                from sonar_mast3r.acoustic.surface import RatioSurfaceRenderer
+
+                self._renderer = RatioSurfaceRenderer(
+                    self.grid, camera, level=self.level, device=self.device
+                )
+            else:
+                from sonar_mast3r.acoustic.render import DepthRenderer
+
+                self._renderer = DepthRenderer(self.grid, camera, device=self.device)
+        if self.surface == "ratio":
+            return self._renderer.render(T_WC, max_range=self.max_range)
         return self._renderer.render(
             T_WC, subvoxel=self.subvoxel, z_depth=False, max_range=self.max_range
         )
