@@ -35,6 +35,13 @@ def brute_force(carver: ExactCarver, images: np.ndarray) -> np.ndarray:
     return out
 
 
+def flat_lookup(carver: ExactCarver, images: np.ndarray) -> np.ndarray:
+    """The carver's lookup table as (B, R, Nc); checks its trailing guard entry."""
+    flat = carver.lookup_images(list(images)).numpy()
+    assert not flat[-1]
+    return flat[:-1].reshape(carver.R, len(images), carver.Nc).transpose(1, 0, 2)
+
+
 @pytest.mark.parametrize("dtype", [np.uint8, np.float32])
 @pytest.mark.parametrize("voxel,scale", [(0.05, 0.5), (0.1, 1.5), (0.02, 2.0)])
 def test_lookup_matches_brute_force(dtype, voxel, scale):
@@ -49,11 +56,11 @@ def test_lookup_matches_brute_force(dtype, voxel, scale):
     cfg = CarveConfig(voxel_size=voxel, footprint_scale=scale)
     spec = GridSpec(np.zeros(3), voxel, (4, 4, 4))
     carver = ExactCarver(cfg, GEOM, spec, torch.device("cpu"))
-    got = carver.lookup_images(list(images)).permute(1, 0, 2).numpy()  # (R, B, nc) -> (B, R, nc)
+    got = flat_lookup(carver, images)
     want = brute_force(carver, images)
     rows = slice(carver._first_row, None)
     assert want[:, rows].mean() > 0.02
     np.testing.assert_array_equal(got[:, rows], want[:, rows])
     # a second, shorter batch reuses no stale state
-    got2 = carver.lookup_images(list(images[:2])).permute(1, 0, 2).numpy()
+    got2 = flat_lookup(carver, images[:2])
     np.testing.assert_array_equal(got2[:, rows], want[:2, rows])

@@ -123,6 +123,8 @@ class ExactCarver:
         self._block_first = torch.as_tensor(spec.origin + (first + 0.5) * v, device=dev)
         self._block_centre = self._block_first + (k - 1) * v / 2
         self.block_radius = math.sqrt(3) * (k - 1) * v / 2
+        self._origin64 = torch.as_tensor(np.asarray(spec.origin, dtype=np.float64), device=dev)
+        self._block_centre32 = (self._block_centre - self._origin64).T.float().contiguous()
         ar = torch.arange(k, device=dev, dtype=torch.float32) * v
         self._ar = ar
         self.extra = {"block_size": k, "footprint_halfwidth_bins": self.hr, "beam_pool": self.sb}
@@ -144,13 +146,14 @@ class ExactCarver:
                 # range-major returns with W zero beams on both sides, and two work arrays
                 "ret": np.zeros((R + 2 * hr, bsz, nc + 2 * W), dtype=np.uint8),
                 "lev": np.zeros((2, (R + 2 * hr) * bsz, nc + 2 * W), dtype=np.uint8),
-                "out": np.zeros((R * bsz, nc), dtype=np.uint8),
+                "out": np.zeros(R * bsz * nc + 1, dtype=np.uint8),  # + the guard (0)
             }
             self._work = {key: ws}  # one batch size at a time (the last batch may be short)
         return ws
 
     def lookup_images(self, images: list[np.ndarray]) -> torch.Tensor:
-        """Footprint-dilated return images, bool (R, B, N / sb) (beams pooled by ``sb``).
+        """Footprint-dilated return images: flat bool (R * B * N / sb + 1,), i.e. (R, B,
+        N / sb) (beams pooled by ``sb``) and one trailing False (the out-of-frustum guard).
 
         Host side in C-speed numpy / OpenCV calls, each over the whole batch: the polar
         gather runs on the frames-innermost transpose of the batch (one index lookup moves
@@ -229,7 +232,8 @@ class ExactCarver:
         # holds the OR over s beams, and a window of n = 2w + 1 beams is the OR of two
         # level-s entries (s the largest power of two <= n). Runs go from far (narrow) to
         # near (wide), so each new level is only built over the rows still to come.
-        out = ws["out"]
+        out_flat = ws["out"]
+        out = out_flat[:-1].reshape(R * bsz, nc)
         cur, span = cur.reshape(-1, ncp)[: R * bsz], 1
         first = self._first_row * bsz
         for a, b, w in reversed(self._runs):
@@ -244,35 +248,41 @@ class ExactCarver:
             np.bitwise_or(
                 cur[blk, lo : lo + nc], cur[blk, lo + n - span : lo + n - span + nc], out=out[blk]
             )
-        return torch.from_numpy(out.view(np.bool_).reshape(R, bsz, nc)).to(self.device)
+        return torch.from_numpy(out_flat.view(np.bool_)).to(self.device)
 
     def _keep_blocks(self, Rw: torch.Tensor, tw: torch.Tensor):
         """(frame, block) pairs whose block may intersect the frustum (conservative), and
-        whether the block lies entirely inside it."""
-        s = (
-            torch.einsum("nk,bkj->bnj", self._block_centre, Rw)
-            - torch.einsum("bk,bkj->bj", tw, Rw)[:, None]
-        )
-        rho = self.block_radius
-        d = s.norm(dim=-1)
-        keep = (d - rho < self.r_max) & (d + rho >= self.r_min)
+        whether the block lies entirely inside it.
+
+        Float32 (B, n_blocks) rows per sonar axis, from block centres relative to the grid
+        origin; every test is a signed distance compared with the block radius (plus 0.1 mm,
+        far above the float32 error), so kept blocks are a superset and full blocks a subset
+        of the exact answer.
+        """
+        o = self._origin64
+        R32 = Rw.float()
+        # s = R^T (c - t): (B, 3, n) = (B, 3, 3) @ (3, n) - (B, 3, 1)
+        t32 = torch.einsum("bkj,bk->bj", Rw, tw - o).float()
+        s = torch.matmul(R32.transpose(1, 2), self._block_centre32)
+        s.sub_(t32[:, :, None])
+        sx, sy, sz = s.unbind(1)
+        rho = self.block_radius + 1e-4
+        h = torch.hypot(sx, sy)
+        d = torch.hypot(h, sz)
+        keep = (d < self.r_max + rho) & (d >= self.r_min - rho)
+        sz = sz.abs()
+        ca, sa = math.cos(self.half_ap), math.sin(self.half_ap)
+        el_dist = sz * ca - h * sa  # signed distance to the elevation cone (> 0 outside)
+        keep &= el_dist < rho
+        full = (d < self.r_max - rho) & (d > self.r_min + rho) & (el_dist < -rho)
         if self.half_fov < math.pi / 2:
             ca, sa = math.cos(self.half_fov), math.sin(self.half_fov)
-            keep &= (-sa * s[..., 0] + ca * s[..., 1] < rho) & (
-                -sa * s[..., 0] - ca * s[..., 1] < rho
-            )
-        h = torch.sqrt(s[..., 0] ** 2 + s[..., 1] ** 2)
-        el = torch.atan2(s[..., 2].abs(), h)
-        ang = (el - self.half_ap).clamp(0, math.pi / 2)
-        keep &= (d * torch.sin(ang) < rho) | (d < rho)
-        # blocks entirely inside the frustum (with a small safety margin) skip the tests
-        m = rho + 1e-4
-        full = keep & (d + m < self.r_max) & (d - m > self.r_min) & (el < self.half_ap)
-        full &= d * torch.sin((self.half_ap - el).clamp_min(0.0)) > m
-        if self.half_fov < math.pi / 2:
-            full &= (-sa * s[..., 0] + ca * s[..., 1] < -m) & (
-                -sa * s[..., 0] - ca * s[..., 1] < -m
-            )
+            # signed distances to the two azimuth planes through the sonar (> 0 outside)
+            left = ca * sy - sa * sx
+            right = -ca * sy - sa * sx
+            az = torch.maximum(left, right)
+            keep &= az < rho
+            full &= az < -rho
         else:
             full &= False
         fr, blk = keep.nonzero(as_tuple=True)
@@ -285,123 +295,97 @@ class ExactCarver:
         dev = self.device
         k = self.k
         nblocks = int(np.prod(self.nb))
-        obs = torch.zeros((nblocks, k**3), dtype=torch.int32, device=dev)
-        occ = torch.zeros((nblocks, k**3), dtype=torch.int32, device=dev)
-        obs8 = torch.zeros((nblocks, k**3), dtype=torch.uint8, device=dev)
-        occ8 = torch.zeros((nblocks, k**3), dtype=torch.uint8, device=dev)
+        # voxel-major (k^3, n_blocks) counts: obs = (frames whose frustum may touch the
+        # block) - (of those, frames that missed the voxel); per-batch uint8 partial counts
+        seen = torch.zeros(nblocks, dtype=torch.int32, device=dev)
+        missed = torch.zeros((k**3, nblocks), dtype=torch.int32, device=dev)
+        occ = torch.zeros((k**3, nblocks), dtype=torch.int32, device=dev)
+        missed8 = torch.zeros((k**3, nblocks), dtype=torch.uint8, device=dev)
+        occ8 = torch.zeros((k**3, nblocks), dtype=torch.uint8, device=dev)
         # uint8 batch counts (< 256 frames) and float32-exact table indices (< 2^24)
-        batch = max(1, min(self.config.batch_frames, 255, ((1 << 24) - 1) // (self.R * self.Nc)))
-        tan_fov = math.tan(min(self.half_fov, math.pi / 2 - 1e-9))
-        wide = self.half_fov >= math.pi / 2
-        tan2_ap = math.tan(self.half_ap) ** 2
-        rmin2, rmax2 = self.r_min**2, self.r_max**2
-        R_, N_ = self.R, self.Nc
-        inv_dcol = self.inv_dtheta / self.sb
+        batch = max(1, min(self.config.batch_frames, 255, ((1 << 24) - 2) // (self.R * self.Nc)))
+        per_chunk = max(1, CHUNK_VOXELS // k**3)
         for sl in batches(len(images), batch, progress, "exact carving"):
-            table = self.lookup_images(images[sl]).reshape(-1)
+            table = self.lookup_images(images[sl])  # flat, one trailing False (the guard)
             T = torch.as_tensor(poses[sl], device=dev)
             Rw, tw = T[:, :3, :3], T[:, :3, 3]
             fr, blk, full = self._keep_blocks(Rw, tw)
             if fr.numel() == 0:
                 continue
+            seen.index_add_(0, blk, torch.ones_like(blk, dtype=torch.int32))
             # sonar-frame centre of each kept block's first voxel and the per-axis steps
             s0 = torch.einsum("nk,nkj->nj", self._block_first[blk] - tw[fr], Rw[fr]).float()
             ax = Rw[fr].float()  # row i = sonar coords of a unit step along world axis i
-            per_chunk = max(1, CHUNK_VOXELS // k**3)
-            obs8.zero_()
+            missed8.zero_()
             occ8.zero_()
-            guard = table.numel()
-            table = torch.cat((table, table.new_zeros(1)))  # index ``guard`` reads False
-            fbase = (fr * N_).to(torch.float32)
-            row_stride = (sl.stop - sl.start) * N_
+            fbase = (fr * self.Nc).to(torch.float32)
+            row_stride = float((sl.stop - sl.start) * self.Nc)
             for is_full in (False, True):
                 sel = (full == is_full).nonzero(as_tuple=True)[0]
                 for c0 in range(0, sel.numel(), per_chunk):
                     ix = sel[c0 : c0 + per_chunk]
-                    inside, hit = self._chunk(
-                        s0[ix],
-                        ax[ix],
-                        fbase[ix],
-                        table,
-                        guard,
-                        tan_fov,
-                        wide,
-                        tan2_ap,
-                        rmin2,
-                        rmax2,
-                        R_,
-                        N_,
-                        row_stride,
-                        inv_dcol,
-                        tests=not is_full,
+                    outside, hit = self._chunk(
+                        s0[ix], ax[ix], fbase[ix], table, row_stride, tests=not is_full
                     )
-                    obs8.index_add_(0, blk[ix], inside)
-                    occ8.index_add_(0, blk[ix], hit)
-            obs += obs8  # per-batch uint8 counts (a batch has < 256 frames)
+                    if outside is not None:
+                        missed8.index_add_(1, blk[ix], outside)
+                    occ8.index_add_(1, blk[ix], hit)
+            missed += missed8  # per-batch uint8 counts (a batch has < 256 frames)
             occ += occ8
+        obs = seen[None, :] - missed
         return self._unblock(obs), self._unblock(occ)
 
-    def _chunk(
-        self,
-        s0c,
-        axc,
-        fbase,
-        table,
-        guard,
-        tan_fov,
-        wide,
-        tan2_ap,
-        rmin2,
-        rmax2,
-        n_rows,
-        n_cols,
-        row_stride,
-        inv_dcol,
-        tests: bool = True,
-    ):
-        """Frustum test and lookup for the voxels of K kept blocks: uint8 (K, k^3) inside and
-        hit flags. In-place float32 arithmetic keeps the number of temporaries small."""
-        ar = self._ar
+    def _chunk(self, s0c, axc, fbase, table, row_stride: float, tests: bool = True):
+        """Frustum test and lookup for the voxels of K kept blocks: uint8 (k^3, K) flags of
+        voxels outside the frustum (None for blocks known to be inside) and of hits.
+
+        Voxel-major (k, k, k, K) float32 arithmetic, in place where possible: the long
+        innermost axis keeps every op vectorized.
+        """
+        ar = self._ar[:, None]
         K, k = s0c.shape[0], self.k
         comp = []
-        for j in range(3):  # s_j = s0_j + a*e_aj + b*e_bj + c*e_cj (broadcast)
-            sj = (s0c[:, j, None] + ar * axc[:, 0, j, None])[:, :, None, None]
-            sj = sj + (ar * axc[:, 1, j, None])[:, None, :, None]
-            sj = sj + (ar * axc[:, 2, j, None])[:, None, None, :]
-            comp.append(sj.reshape(K, k**3))
+        for j in range(3):  # s_j = s0_j + a*e_aj + b*e_bj + c*e_cj (broadcast, left to right)
+            sj = (s0c[None, :, j] + ar * axc[None, :, 0, j])[:, None, :]
+            sj = (sj + ar * axc[None, :, 1, j])[:, :, None, :]
+            sj = sj + ar * axc[None, :, 2, j]
+            comp.append(sj.reshape(k**3, K))
         sx, sy, sz = comp
         h2 = sx * sx
         h2.addcmul_(sy, sy)
         r2 = torch.addcmul(h2, sz, sz)
         t1 = torch.empty_like(sx)
-        if tests:
-            inside = r2 < rmax2
-            inside &= r2 >= rmin2
-            if wide:
+        n_rows, n_cols = self.R, self.Nc
+        if tests:  # the negation of: r_min <= r < r_max, |azimuth|, |elevation| in the fan
+            outside = r2 >= self.r_max**2
+            outside |= r2 < self.r_min**2
+            if self.half_fov >= math.pi / 2:
                 torch.atan2(sy, sx, out=t1)
-                inside &= t1.abs_() <= self.half_fov
+                outside |= t1.abs_() > self.half_fov
             else:
                 torch.abs(sy, out=t1)
-                inside &= t1 <= sx * tan_fov
+                outside |= t1 > sx * math.tan(self.half_fov)
             torch.mul(sz, sz, out=t1)
-            h2.mul_(tan2_ap)
-            inside &= t1 <= h2
-        else:  # the whole block is inside the frustum
-            inside = torch.ones(sx.shape, dtype=torch.bool, device=sx.device)
-        # table index (float32 is exact below 2^24): (row * B + frame) * N + column
-        r2.sqrt_().mul_(self.inv_dr).floor_().clamp_(max=n_rows - 1)
+            h2.mul_(math.tan(self.half_ap) ** 2)
+            outside |= t1 > h2
+        # table index (integers, exact in float32 below 2^24): (row * B + frame) * N + column
+        r2.sqrt_().mul_(self.inv_dr).floor_()
         torch.atan2(sy, sx, out=t1)
-        t1.add_(self.half_fov).mul_(inv_dcol).floor_().clamp_(0, n_cols - 1)
-        r2.mul_(row_stride).add_(t1).add_(fbase[:, None])
-        idx = (torch.where(inside, r2, float(guard)) if tests else r2).to(torch.int32)
-        hit = table.index_select(0, idx.reshape(-1)).reshape(K, -1)  # guard reads False
-        return inside.view(torch.uint8), hit.view(torch.uint8)
+        t1.add_(self.half_fov).mul_(self.inv_dtheta / self.sb).floor_()
+        if tests:  # a voxel of a full block lies inside: its row and column are in range
+            r2.clamp_(max=n_rows - 1)
+            t1.clamp_(0, n_cols - 1)
+        t1.add_(r2, alpha=row_stride).add_(fbase)
+        if tests:
+            t1.masked_fill_(outside, float(table.numel() - 1))  # the guard reads False
+        hit = table.index_select(0, t1.to(torch.int32).reshape(-1)).reshape(k**3, K)
+        return (outside.view(torch.uint8) if tests else None), hit.view(torch.uint8)
 
     def _unblock(self, counts: torch.Tensor) -> torch.Tensor:
-        """Blocked (n_blocks, k^3) counts -> dense (X, Y, Z)."""
+        """Blocked (k^3, n_blocks) counts -> dense (X, Y, Z)."""
         k = self.k
         nx, ny, nz = self.nb
-        dense = counts.reshape(nx, ny, nz, k, k, k).permute(0, 3, 1, 4, 2, 5)
+        dense = counts.reshape(k, k, k, nx, ny, nz).permute(3, 0, 4, 1, 5, 2)
         dense = dense.reshape(nx * k, ny * k, nz * k)
         X, Y, Z = self.spec.shape
         return dense[:X, :Y, :Z].contiguous()
