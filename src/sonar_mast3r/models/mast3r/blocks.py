@@ -16,6 +16,15 @@ from sonar_mast3r.models.mast3r.rope import apply_rope
 Rope = tuple[torch.Tensor, torch.Tensor]
 
 
+def _residual(branch: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
+    """``x + branch``, accumulated into the fresh ``branch`` tensor when dtypes allow.
+
+    Saves one full-size allocation per residual; the block input ``x`` is never modified (the
+    decoders keep every layer's output for the heads).
+    """
+    return branch.add_(x) if branch.dtype == x.dtype else x + branch
+
+
 class Mlp(nn.Module):
     """Linear -> exact (erf) GELU -> Linear; parameter names ``fc1``, ``fc2``."""
 
@@ -93,8 +102,8 @@ class EncoderBlock(nn.Module):
         self.mlp = Mlp(dim, int(dim * mlp_ratio))
 
     def forward(self, x: torch.Tensor, rope: Rope) -> torch.Tensor:
-        x = x + self.attn(self.norm1(x), rope)
-        return x + self.mlp(self.norm2(x))
+        x = _residual(self.attn(self.norm1(x), rope), x)
+        return _residual(self.mlp(self.norm2(x)), x)
 
 
 class DecoderBlock(nn.Module):
@@ -114,7 +123,7 @@ class DecoderBlock(nn.Module):
 
     def forward(self, x: torch.Tensor, y: torch.Tensor, rope_x: Rope, rope_y: Rope) -> torch.Tensor:
         """Update x (B, Nx, C) given the other view's tokens y (B, Ny, C); y is not changed."""
-        x = x + self.attn(self.norm1(x), rope_x)
+        x = _residual(self.attn(self.norm1(x), rope_x), x)
         mem = self.norm_y(y)
-        x = x + self.cross_attn(self.norm2(x), mem, mem, rope_x, rope_y)
-        return x + self.mlp(self.norm3(x))
+        x = _residual(self.cross_attn(self.norm2(x), mem, mem, rope_x, rope_y), x)
+        return _residual(self.mlp(self.norm3(x)), x)

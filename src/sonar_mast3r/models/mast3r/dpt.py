@@ -21,6 +21,25 @@ def _upsample2(x: torch.Tensor) -> torch.Tensor:
     return F.interpolate(x, scale_factor=2, mode="bilinear", align_corners=True)
 
 
+class Conv1x1(nn.Conv2d):
+    """1×1 convolution; on a channels-last map it runs as one matrix product over channels.
+
+    Same parameters (``weight`` (C_out, C_in, 1, 1), ``bias``) as ``nn.Conv2d(C_in, C_out, 1)``.
+    A channels-last (B, C, H, W) map is a contiguous (B, H, W, C) array, so the conv is a plain
+    BLAS GEMM; PyTorch's conv dispatch sends small-batch 1×1 convs to a slow generic kernel
+    on one CPU thread. Other layouts use the ordinary convolution.
+    """
+
+    def __init__(self, c_in: int, c_out: int, bias: bool = True) -> None:
+        super().__init__(c_in, c_out, 1, bias=bias)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        if x.is_contiguous(memory_format=torch.channels_last) and not x.is_contiguous():
+            y = F.linear(x.permute(0, 2, 3, 1), self.weight.flatten(1), self.bias)
+            return y.permute(0, 3, 1, 2)  # channels-last (B, C_out, H, W)
+        return super().forward(x)
+
+
 class ResidualConvUnit(nn.Module):
     """z + conv2(relu(conv1(relu(z)))) with 3×3 convolutions (pre-activation, no norm)."""
 
@@ -30,23 +49,29 @@ class ResidualConvUnit(nn.Module):
         self.conv2 = nn.Conv2d(ch, ch, 3, padding=1)
 
     def forward(self, z: torch.Tensor) -> torch.Tensor:
-        return z + self.conv2(F.relu(self.conv1(F.relu(z))))
+        # In-place ReLU and residual add on fresh conv outputs: no extra full-size tensors.
+        return self.conv2(self.conv1(F.relu(z)).relu_()).add_(z)
 
 
 class FusionBlock(nn.Module):
-    """Feature fusion: (main [+ RCU1(skip)]) -> RCU2 -> bilinear ×2 -> 1×1 conv."""
+    """Feature fusion: (main [+ RCU1(skip)]) -> RCU2 -> bilinear ×2 -> 1×1 conv.
+
+    The 1×1 conv runs before the upsampling: a per-pixel affine map commutes with bilinear
+    interpolation (its weights sum to one), so the result is the same up to float rounding
+    and the conv sees a 4× smaller map.
+    """
 
     def __init__(self, ch: int) -> None:
         super().__init__()
-        self.out_conv = nn.Conv2d(ch, ch, 1)
+        self.out_conv = Conv1x1(ch, ch)
         # resConfUnit1 is dead weight in the coarsest block (no skip input) but is in the
         # checkpoint, so every block owns one.
         self.resConfUnit1 = ResidualConvUnit(ch)
         self.resConfUnit2 = ResidualConvUnit(ch)
 
     def forward(self, main: torch.Tensor, skip: torch.Tensor | None = None) -> torch.Tensor:
-        s = main if skip is None else main + self.resConfUnit1(skip)
-        return self.out_conv(_upsample2(self.resConfUnit2(s)))
+        s = main if skip is None else self.resConfUnit1(skip).add_(main)
+        return _upsample2(self.out_conv(self.resConfUnit2(s)))
 
 
 class _Scratch(nn.Module):
@@ -104,17 +129,17 @@ class DPTBranch(nn.Module):
             nn.Conv2d(feature_dim, feature_dim // 2, 3, padding=1),
             Interpolate2x(),
             nn.Conv2d(feature_dim // 2, last_dim, 3, padding=1),
-            nn.ReLU(),
-            nn.Conv2d(last_dim, num_channels, 1),
+            nn.ReLU(inplace=True),
+            Conv1x1(last_dim, num_channels),
         )
         d0, d1, d2, d3 = layer_dims
         self.act_postprocess = nn.ModuleList(
             [
-                nn.Sequential(nn.Conv2d(dim_tokens[0], d0, 1), nn.ConvTranspose2d(d0, d0, 4, 4)),
-                nn.Sequential(nn.Conv2d(dim_tokens[1], d1, 1), nn.ConvTranspose2d(d1, d1, 2, 2)),
-                nn.Sequential(nn.Conv2d(dim_tokens[2], d2, 1)),
+                nn.Sequential(Conv1x1(dim_tokens[0], d0), nn.ConvTranspose2d(d0, d0, 4, 4)),
+                nn.Sequential(Conv1x1(dim_tokens[1], d1), nn.ConvTranspose2d(d1, d1, 2, 2)),
+                nn.Sequential(Conv1x1(dim_tokens[2], d2)),
                 nn.Sequential(
-                    nn.Conv2d(dim_tokens[3], d3, 1), nn.Conv2d(d3, d3, 3, stride=2, padding=1)
+                    Conv1x1(dim_tokens[3], d3), nn.Conv2d(d3, d3, 3, stride=2, padding=1)
                 ),
             ]
         )

@@ -11,7 +11,6 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 
 import torch
-import torch.nn.functional as F  # noqa: N812 (PyTorch convention)
 from torch import nn
 
 from sonar_mast3r.models.mast3r.blocks import Mlp
@@ -87,27 +86,36 @@ class CatMlpDptHead(nn.Module):
         out = (cfg.desc_dim + int(cfg.two_confs)) * cfg.patch_size**2
         self.head_local_features = Mlp(idim, int(cfg.local_mlp_ratio * idim), out)
 
-    def raw(self, tokens: Sequence[torch.Tensor], image_hw: tuple[int, int]) -> torch.Tensor:
-        """Raw (B, H, W, 4 + d + two_confs) map before post-processing (spec §9.3)."""
+    def _maps(
+        self, tokens: Sequence[torch.Tensor], image_hw: tuple[int, int]
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """Channel-last DPT map (B, H, W, 4) and local-feature map (B, H, W, d + two_confs)."""
         H, W = image_hw
         P = self.patch_size
-        dpt = self.dpt(tokens, image_hw)
+        # (B, H, W, 4) view; contiguous when the DPT runs channels-last.
+        dpt = self.dpt(tokens, image_hw).permute(0, 2, 3, 1)
         cat = torch.cat((tokens[0], tokens[-1]), dim=-1)  # encoder first, then normed decoder
-        local = self.head_local_features(cat)  # (B, N, (d+1)·P²)
-        B, _, F_ = local.shape
-        local = F.pixel_shuffle(local.transpose(1, 2).reshape(B, F_, H // P, W // P), P)
-        return torch.cat((dpt, local), dim=1).permute(0, 2, 3, 1)
+        local = self.head_local_features(cat)  # (B, N, F·P²), feature f at f·P² + i·P + j
+        B, _, FP = local.shape
+        F_ = FP // (P * P)
+        # The ×P pixel shuffle, written straight to channel-last (one copy, no NCHW detour).
+        local = local.view(B, H // P, W // P, F_, P, P).permute(0, 1, 4, 2, 5, 3)
+        return dpt, local.reshape(B, H, W, F_)
+
+    def raw(self, tokens: Sequence[torch.Tensor], image_hw: tuple[int, int]) -> torch.Tensor:
+        """Raw (B, H, W, 4 + d + two_confs) map before post-processing (spec §9.3)."""
+        return torch.cat(self._maps(tokens, image_hw), dim=-1)
 
     def forward(self, tokens: Sequence[torch.Tensor], image_hw: tuple[int, int]) -> HeadOutput:
         """Head-input list of (B, N, C) tokens -> :class:`HeadOutput` on the (H, W) grid."""
-        r = self.raw(tokens, image_hw)
+        dpt, local = self._maps(tokens, image_hw)
         cfg = self.cfg
         d = self.desc_dim
-        pts = postprocess_depth(r[..., 0:3], cfg.depth_mode)
-        conf = postprocess_conf(r[..., 3], cfg.conf_mode)
-        desc = r[..., 4 : 4 + d]
+        pts = postprocess_depth(dpt[..., 0:3], cfg.depth_mode)
+        conf = postprocess_conf(dpt[..., 3], cfg.conf_mode)
+        desc = local[..., :d]
         desc = desc / desc.norm(dim=-1, keepdim=True)
         desc_conf = (
-            postprocess_conf(r[..., 4 + d], cfg.desc_conf_mode) if cfg.two_confs else conf.clone()
+            postprocess_conf(local[..., d], cfg.desc_conf_mode) if cfg.two_confs else conf.clone()
         )
         return HeadOutput(pts3d=pts, conf=conf, desc=desc, desc_conf=desc_conf)

@@ -54,8 +54,10 @@ def apply_rope(t: torch.Tensor, cos: torch.Tensor, sin: torch.Tensor) -> torch.T
     """Rotate per-head vectors ``t`` (..., N, D) with tables from :func:`rope_tables`.
 
     ``t * cos + rot(t) * sin`` with rot(u) = [-u2, u1] in each half; the swap of the two
-    quarters of each half is one ``flip``, the minus sign lives in the sine table.
+    quarters of each half is one ``flip``, the minus sign lives in the sine table. The flip's
+    copy is the only new tensor: sine and cosine terms are applied to it in place (half the
+    memory traffic of four separate ops; same values up to the rounding of a fused add).
     """
     D = t.shape[-1]
-    swapped = t.unflatten(-1, (2, 2, D // 4)).flip(-2).flatten(-3)
-    return t * cos + swapped * sin
+    out = t.unflatten(-1, (2, 2, D // 4)).flip(-2).flatten(-3)
+    return out.mul_(sin).addcmul_(t, cos)
