@@ -24,6 +24,7 @@ import importlib.util
 import statistics
 import sys
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -40,6 +41,7 @@ from tests.doubles import (  # noqa: E402
 )
 
 from sonar_mast3r.fusion import graph, sim3  # noqa: E402
+from sonar_mast3r.fusion import pipeline as pipeline_module  # noqa: E402
 from sonar_mast3r.fusion.config import load_fusion_config  # noqa: E402
 from sonar_mast3r.fusion.matching import MatchingParams, match, stride_queries  # noqa: E402
 from sonar_mast3r.fusion.pipeline import STAGES, GridDepth  # noqa: E402
@@ -79,11 +81,32 @@ def bench_pipeline(args, dev) -> None:
     model = make_backend(args.backend, dev, ds, cfg, args.checkpoint)
     depth = GridDepth(analytic_grid(voxel=0.02), device=dev)
     pipe = cfg.setup(model, depth, ds.optical.camera, device=str(dev))
-    pipe.step(ds.optical.frames[0])  # warm-up (first keyframe)
-    t0, c0 = time.perf_counter(), time.process_time()
-    for f in ds.optical.frames[1:]:
-        pipe.step(f)
-    wall, cpu = time.perf_counter() - t0, time.process_time() - c0
+    # CPU time of every matching call (tracking and graph edges) and of every Gauss-Newton solve
+    # (one per new keyframe) inside the run, measured around the pipeline's own calls
+    calls: dict[str, list[float]] = {"match": [], "gn": []}
+
+    def timed(key, fn):
+        def wrapper(*a, **k):
+            c = time.process_time()
+            out = fn(*a, **k)
+            calls[key].append(1e3 * (time.process_time() - c))
+            return out
+
+        return wrapper
+
+    match_orig = pipeline_module.match
+    pipeline_module.match = timed("match", match_orig)
+    pipe.graph.optimize = timed("gn", pipe.graph.optimize)  # type: ignore[method-assign]
+    try:
+        pipe.step(ds.optical.frames[0])  # warm-up (first keyframe)
+        calls["match"].clear()
+        calls["gn"].clear()
+        t0, c0 = time.perf_counter(), time.process_time()
+        for f in ds.optical.frames[1:]:
+            pipe.step(f)
+        wall, cpu = time.perf_counter() - t0, time.process_time() - c0
+    finally:
+        pipeline_module.match = match_orig
     n = len(ds.optical.frames) - 1
     rows = pipe.results[1:]
     print(
@@ -103,9 +126,45 @@ def bench_pipeline(args, dev) -> None:
         f"  end to end: {n / wall:.2f} frames/s wall, {n / max(cpu, 1e-9):.2f} frames per "
         f"CPU-second ({n} frames, {wall:.1f} s wall, {cpu:.1f} s CPU)"
     )
+    for key, label in (("match", "matching call"), ("gn", "Gauss-Newton solve (per keyframe)")):
+        v = calls[key]
+        if v:
+            print(
+                f"  {label}: {len(v)} calls, mean {statistics.fmean(v):.1f} ms CPU, "
+                f"median {statistics.median(v):.1f}, max {max(v):.1f}"
+            )
+    if pipe.graph.factors:
+        print(
+            f"  final graph: {len(pipe.map)} keyframes, {len(pipe.graph.factors)} factors, "
+            f"components {[len(c) for c in pipe.graph.components()]}"
+        )
+
+
+def scene_pair(H: int, W: int, dev):
+    """Two 512x384-style views of the analytic scene 3 cm apart: (X1, X2 in camera 1, D1, D2)."""
+    from tests.doubles import cast_scene, look_at, world_descriptors
+
+    from sonar_mast3r.io import PinholeCamera
+
+    cam = PinholeCamera(W, H, 0.9 * W, 0.9 * W, (W - 1) / 2, (H - 1) / 2)
+    rays = cam.rays(dtype=torch.float64)
+    out = []
+    for pos, tgt in (((0.0, 0.0, 0.45), (0.1, 0.0, 0.0)), ((0.03, 0.01, 0.44), (0.12, 0.01, 0.0))):
+        T = torch.as_tensor(look_at(np.array(pos), np.array(tgt)))
+        d = cast_scene(T[:3, 3], rays @ T[:3, :3].T)
+        out.append((T, d.unsqueeze(-1) * rays))
+    (T1, X1), (T2, X2c) = out
+    T12 = torch.linalg.inv(T1) @ T2
+    X2 = X2c @ T12[:3, :3].T + T12[:3, 3]
+    D1 = world_descriptors(X1 @ T1[:3, :3].T + T1[:3, 3])
+    D2 = world_descriptors(X2c @ T2[:3, :3].T + T2[:3, 3])
+    return tuple(t[None].float().to(dev) for t in (X1, X2, D1, D2))
 
 
 def bench_matching(args, dev, cfg) -> None:
+    """Matching alone at the preset's query stride, on two inputs: the analytic scene pair (most
+    queries converge within a few LM steps) and i.i.d. noise pointmaps (few converge: every LM
+    step runs), each with the default (bilinear) and upstream's Scharr Jacobian."""
     H, W = cfg.rectify.height, cfg.rectify.width
     g = torch.Generator().manual_seed(0)
     X1 = (torch.randn(1, H, W, 3, generator=g) * 0.05 + torch.tensor([0, 0, 0.5])).to(dev)
@@ -116,27 +175,30 @@ def bench_matching(args, dev, cfg) -> None:
         m.max_iter, m.lambda_init, m.convergence_thresh, m.dist_thresh, m.radius, m.dilation_max
     )
     q = stride_queries(H, W, m.query_stride, dev)
-    for label, params in (
-        ("iterative projection", MatchingParams(**{**p.__dict__, "radius": 0})),
-        ("projection + descriptor refinement", p),
-    ):
-        match(X1, X2, D, D, query_idx=q, params=params)
-        ts, cs = [], []
-        for _ in range(args.repeats):
-            if dev.type == "cuda":
-                torch.cuda.synchronize()
-            t, c = time.perf_counter(), time.process_time()
-            match(X1, X2, D, D, query_idx=q, params=params)
-            if dev.type == "cuda":
-                torch.cuda.synchronize()
-            ts.append(1e3 * (time.perf_counter() - t))
-            cs.append(1e3 * (time.process_time() - c))
-        print(
-            f"matching  {label}: {statistics.median(ts):.1f} ms median wall, "
-            f"{statistics.median(cs):.1f} ms CPU "
-            f"({q.numel()} queries, {W}x{H}, radius {params.radius}, "
-            f"dilation {params.dilation_max})"
-        )
+    inputs = {"scene": scene_pair(H, W, dev), "noise": (X1, X2, D, D)}
+    for name, (A, B, DA, DB) in inputs.items():
+        for label, params in (
+            ("iterative projection", replace(p, radius=0)),
+            ("iterative projection, Scharr Jacobian", replace(p, radius=0, jacobian="scharr")),
+            ("projection + descriptor refinement", p),
+        ):
+            res = match(A, B, DA, DB, query_idx=q, params=params)
+            ts, cs = [], []
+            for _ in range(args.repeats):
+                if dev.type == "cuda":
+                    torch.cuda.synchronize()
+                t, c = time.perf_counter(), time.process_time()
+                match(A, B, DA, DB, query_idx=q, params=params)
+                if dev.type == "cuda":
+                    torch.cuda.synchronize()
+                ts.append(1e3 * (time.perf_counter() - t))
+                cs.append(1e3 * (time.process_time() - c))
+            print(
+                f"matching  {name:5s} {label}: {statistics.median(ts):.1f} ms median wall, "
+                f"{min(cs):.1f} ms CPU (best of {args.repeats}; {q.numel()} queries, {W}x{H}, "
+                f"radius {params.radius}, dilation {params.dilation_max}, "
+                f"{float(res.valid.float().mean()):.0%} valid)"
+            )
 
 
 def bench_graph(args, dev, cfg) -> None:
@@ -182,14 +244,19 @@ def bench_graph(args, dev, cfg) -> None:
         )
         for k, v in poses.items()
     }
-    t, c = time.perf_counter(), time.process_time()
-    rep = fg.optimize(est, nodes)
-    dt, dc = time.perf_counter() - t, time.process_time() - c
+    ts, cs = [], []
+    for _ in range(args.repeats):
+        est_r = {k: v.clone() for k, v in est.items()}
+        t, c = time.perf_counter(), time.process_time()
+        rep = fg.optimize(est_r, nodes)
+        ts.append(time.perf_counter() - t)
+        cs.append(time.process_time() - c)
+    dt, dc = statistics.median(ts), min(cs)
     print(
         f"gauss-newton  {K} keyframes, {len(fg.factors)} factors x {q.numel()} pixels, "
         f"{rep.iterations[0]} iterations: {1e3 * dt:.0f} ms "
         f"({1e3 * dt / max(rep.iterations[0], 1):.0f} "
-        f"ms per iteration); {1e3 * dc:.0f} ms CPU"
+        f"ms per iteration) median wall; {1e3 * dc:.0f} ms CPU (best of {args.repeats})"
     )
 
 
