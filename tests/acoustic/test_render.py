@@ -184,3 +184,33 @@ def test_matches_plain_marching_random_grid(density, cam_pos):
     sub = r.render(T, subvoxel=True).numpy().reshape(-1)
     hitm = np.isfinite(d)
     assert np.all(sub[hitm] <= d[hitm] + 1e-6) and np.all(sub[hitm] > d[hitm] - V - 1e-6)
+
+
+@pytest.mark.parametrize("camera", [PINHOLE, FISHEYE], ids=["pinhole", "fisheye"])
+def test_inside_fast_path_equals_general_path(camera):
+    """One camera inside the grid takes the slab-free march; a range limit beyond the grid
+    and a batch of poses take the general one: all agree exactly."""
+    rng = np.random.default_rng(11)
+    occ = rng.random((36, 30, 24)) < 0.04
+    grid = OccupancyGrid(occ, ORIGIN.copy(), V)
+    r = DepthRenderer(grid, camera)
+    T = looking_down(0.3)
+    T[:3, 3] = (-0.3, 0.25, 0.2)
+    fast = r.render(T).numpy()
+    general = r.render(T, max_range=100.0).numpy()
+    batch = r.render(np.stack([T, looking_down(0.5)]))[0].numpy()
+    assert 0.1 < np.isfinite(fast).mean() < 0.95
+    np.testing.assert_array_equal(fast, general)
+    np.testing.assert_array_equal(fast, batch)
+
+
+def test_tile_cones_bound_their_rays():
+    from sonar_mast3r.acoustic.render import tile_cones
+
+    rays = FISHEYE.rays(dtype=torch.float64)
+    axis, chord, tile = tile_cones(rays, 4)
+    r = rays.reshape(-1, 3).float()
+    np.testing.assert_allclose(axis.norm(dim=1).numpy(), 1.0, atol=1e-6)
+    gap = (r - axis[tile]).norm(dim=1)
+    assert torch.all(gap <= chord[tile] + 1e-6)
+    assert len(axis) == 16 * 16 and float(chord.max()) < 0.3

@@ -27,6 +27,11 @@ from sonar_mast3r.runtime import resolve_device
 
 _SQRT3 = math.sqrt(3.0)
 
+#: Pixels per side of the tiles whose cones find a common start sample (``DepthRenderer``).
+CONE_TILE = 4
+#: Cone steps of the pre-pass, at most (it stops earlier once no cone advances).
+CONE_ITERATIONS = 24
+
 
 def skip_table(occupied: np.ndarray) -> np.ndarray:
     """Per voxel, how many ``v``-steps a ray sample there may advance without skipping an
@@ -66,6 +71,53 @@ def box_skip_table(occupied: np.ndarray) -> np.ndarray:
     return skip.astype(np.int16)
 
 
+def padded_gap_table(occupied: np.ndarray) -> np.ndarray:
+    """Cube-to-cube gap (voxels) from every voxel of the grid padded by one voxel to the
+    nearest occupied cube (see :func:`box_skip_table`); -1 for occupied voxels.
+    float32 (X + 2, Y + 2, Z + 2): index ``i + 1`` is grid voxel ``i``."""
+    from scipy.ndimage import binary_dilation, distance_transform_edt
+
+    occ = np.pad(np.asarray(occupied, dtype=bool), 1)
+    if not occ.any():
+        return np.full(occ.shape, 1e9, dtype=np.float32)
+    grown = binary_dilation(occ, structure=np.ones((3, 3, 3), bool))
+    gap = distance_transform_edt(~grown).astype(np.float32)
+    gap[occ] = -1.0
+    return gap
+
+
+def tile_cones(rays: torch.Tensor, tile: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Cones around the rays of ``tile x tile`` pixel tiles.
+
+    Args:
+        rays: (H, W, 3) unit rays (camera frame).
+
+    Returns:
+        axis (T, 3) unit cone axes, chord (T,) the largest ``|r - axis|`` of a tile's rays
+        (a point at distance t along a ray of the tile lies within ``t * chord`` of the axis
+        point at t; inf for tiles with invalid rays), pixel_tile (H * W,) int64 tile index.
+    """
+    H, W, _ = rays.shape
+    tw = -(-W // tile)
+    dev = rays.device
+    ty = torch.arange(H, device=dev) // tile
+    tx = torch.arange(W, device=dev) // tile
+    pixel_tile = (ty[:, None] * tw + tx[None, :]).reshape(-1)
+    n_tiles = int(pixel_tile.max()) + 1
+    r = rays.reshape(-1, 3).double()
+    bad = ~torch.isfinite(r).all(1)
+    r = torch.where(bad[:, None], 0.0, r)
+    axis = torch.zeros((n_tiles, 3), dtype=r.dtype, device=dev).index_add_(0, pixel_tile, r)
+    norm = axis.norm(dim=1, keepdim=True)
+    axis = torch.where(norm > 0, axis / norm.clamp_min(1e-300), torch.tensor([0.0, 0.0, 1.0]))
+    chord = (r - axis[pixel_tile]).norm(dim=1)
+    chord = torch.where(bad, torch.inf, chord)
+    chord = torch.zeros(n_tiles, dtype=r.dtype, device=dev).scatter_reduce_(
+        0, pixel_tile, chord, "amax"
+    )
+    return axis.float(), chord.float(), pixel_tile
+
+
 class DepthRenderer:
     """Renders ray-length (or z) depth from one occupancy grid for one camera model.
 
@@ -92,8 +144,17 @@ class DepthRenderer:
         # one free voxel (skip 1) around the grid so clamped sample indices need no test
         padded = np.pad(table, 1, constant_values=1).astype(np.float32)
         self._skip_padded = torch.as_tensor(padded.reshape(-1), device=dev)
-        self._rays = camera.rays(dev, torch.float64).reshape(-1, 3).float()  # (HW, 3) unit
+        # the same with a border that stops rays (skip 0) and the occupancy to tell hits
+        stop = np.pad(table, 1, constant_values=0).astype(np.float32)
+        self._skip_stop = torch.as_tensor(stop.reshape(-1), device=dev)
+        occ_p = np.pad(np.asarray(grid.occupied, dtype=bool), 1)
+        self._occ_padded = torch.as_tensor(occ_p.reshape(-1), device=dev)
+        rays = camera.rays(dev, torch.float64)
+        self._rays = rays.reshape(-1, 3).float()  # (HW, 3) unit
         self.any_occupied = bool(np.asarray(grid.occupied).any())
+        # cone pre-pass: a cone per tile of pixels proves a start sample for all its rays
+        self._gap_padded = torch.as_tensor(padded_gap_table(grid.occupied).reshape(-1), device=dev)
+        self._cone_axis, self._cone_chord, self._pixel_tile = tile_cones(rays, CONE_TILE)
 
     @torch.no_grad()
     def render(
@@ -125,7 +186,7 @@ class DepthRenderer:
             d_world = torch.matmul(T[:, :3, :3].float(), self._rays.T).permute(1, 0, 2)
             d_world = d_world.contiguous()
             o_world = T[:, :3, 3]
-            out = self._march(o_world, d_world, max_range)
+            out = self._march(o_world, d_world, max_range, T[:, :3, :3].float())
             if subvoxel:
                 sel = torch.isfinite(out).nonzero(as_tuple=True)[0]
                 if sel.numel():
@@ -137,7 +198,50 @@ class DepthRenderer:
         depth = out.to(torch.float32).reshape(P, H, W)
         return depth[0] if single else depth
 
-    def _march(self, o: torch.Tensor, d: torch.Tensor, max_range: float | None) -> torch.Tensor:
+    def _cone_start(self, q0: torch.Tensor, T_rot: torch.Tensor) -> torch.Tensor:
+        """First sample each tile's rays must test: float32 (P, T) ``floor(t) + 1``.
+
+        Cone marching (voxel units) along the tile axis from the camera: at axis point
+        ``t``, every point within the gap ``G`` of its voxel's cube is free, and a tile's
+        rays at ``t' in [t, t + s]`` stay within ``s + t' * chord`` of that point, so
+        ``s = (G - t * chord) / (1 + chord)`` (less a float margin) is proven free for all of
+        them. A cone stops when its step falls under half a voxel.
+        """
+        dev = self.device
+        _, Y, Z = self.shape
+        sy, sx = float(Z + 2), float((Y + 2) * (Z + 2))
+        axis = torch.matmul(T_rot, self._cone_axis.T).permute(1, 0, 2).contiguous()  # (3,P,T)
+        chord = self._cone_chord
+        inv = 1.0 / (1.0 + chord)
+        hi = torch.as_tensor(self.shape, device=dev, dtype=torch.float32) + 1.0
+        P, nt = axis.shape[1], axis.shape[2]
+        t = torch.zeros((P, nt), dtype=torch.float32, device=dev)
+        b0 = torch.empty_like(t)
+        fl = torch.empty_like(t)
+        step = torch.empty_like(t)
+        ix = torch.empty((P, nt), dtype=torch.int32, device=dev)
+        for it in range(CONE_ITERATIONS):
+            # voxel of the axis point, clamped into the padded grid (a point outside is
+            # farther from every occupied cube than its projection onto the box)
+            torch.addcmul(q0[0], axis[0], t, out=b0).clamp_(0.0, float(hi[0])).floor_()
+            torch.mul(b0, sx, out=fl)
+            torch.addcmul(q0[1], axis[1], t, out=b0).clamp_(0.0, float(hi[1])).floor_()
+            fl.add_(b0, alpha=sy)
+            torch.addcmul(q0[2], axis[2], t, out=b0).clamp_(0.0, float(hi[2])).floor_()
+            fl.add_(b0)
+            ix.copy_(fl)
+            torch.index_select(self._gap_padded, 0, ix.reshape(-1), out=step.reshape(-1))
+            # 0.01 voxel margin for float32 positions
+            step.sub_(0.01).addcmul_(t, chord, value=-1.0).mul_(inv)
+            step.masked_fill_(step < 0.5, 0.0)  # a stalled cone stays where it is
+            t.add_(step)
+            if it % 4 == 3 and not bool((step > 0).any()):
+                break
+        return t.floor_().add_(1.0)
+
+    def _march(
+        self, o: torch.Tensor, d: torch.Tensor, max_range: float | None, T_rot: torch.Tensor
+    ) -> torch.Tensor:
         """First occupied sample ``t_k = k v`` of each ray; NaN where none.
 
         ``o`` (P, 3) pose origins, ``d`` (3, P, n) unit world directions; returns (P * n,)
@@ -153,6 +257,9 @@ class DepthRenderer:
         # +1: the padded skip table starts one voxel before the grid
         q0 = ((o.float() - self.origin.float()) / v).T[:, :, None] + 1.0  # (3, P, 1)
         dims = torch.as_tensor(self.shape, device=dev, dtype=torch.float32)[:, None, None]
+        k_cone = self._cone_start(q0, T_rot).index_select(1, self._pixel_tile)
+        if P == 1 and max_range is None and bool(((q0 >= 1.0) & (q0 < dims + 1.0)).all()):
+            return self._march_inside(q0[:, 0, 0], d[:, 0], k_cone[0])
         state = torch.empty((8, P, n), dtype=torch.float32, device=dev)
         state[0:3] = q0
         state[3:6] = d
@@ -164,6 +271,7 @@ class DepthRenderer:
         torch.amax(torch.minimum(a, b), 0, out=k)
         k.clamp_min_(0.0).ceil_().clamp_min_(1.0)
         torch.amin(torch.maximum(a, b), 0, out=k_end).floor_()
+        torch.maximum(k, k_cone, out=k)  # samples the cones proved free need no test
         if max_range is not None:
             k_end.clamp_max_(math.floor(float(max_range) / v))
         state = state.reshape(8, N)
@@ -218,6 +326,58 @@ class DepthRenderer:
                     return t_hit
                 active = keep if active is None else active[keep]
                 state = state.index_select(1, keep)
+
+    def _march_inside(self, q0: torch.Tensor, d: torch.Tensor, k0: torch.Tensor) -> torch.Tensor:
+        """:meth:`_march` for one camera inside the grid (no range limit): no slab test.
+
+        A ray starts inside the grid and cannot come back once out, so a sample's voxel
+        is clamped into the padded table, whose border voxels (skip 0, not occupied) stop
+        the ray as a miss. ``q0`` (3,) padded voxel coordinates of the camera, ``d`` (3, n)
+        unit directions, ``k0`` (n,) first sample to test.
+        """
+        dev = self.device
+        v = self.voxel
+        X, Y, Z = self.shape
+        n = d.shape[1]
+        qx, qy, qz = (float(c) for c in q0)
+        top = (X + 1.0, Y + 1.0, Z + 1.0)
+        # flat index of voxel (i, j, k) = (i, j, k) . strides: one (1, 3) x (3, m) product
+        # (exact: integers below 2^24)
+        strides = torch.tensor([[float((Y + 2) * (Z + 2)), float(Z + 2), 1.0]], device=dev)
+        skip, occ = self._skip_stop, self._occ_padded
+        kk = k0.clone()
+        # per ray: the sample it stopped at, NaN for a miss (written when it leaves the batch)
+        k_hit = torch.empty(n, dtype=torch.float32, device=dev)
+        buf = torch.empty(3 * n, dtype=torch.float32, device=dev)
+        flat = torch.empty(n, dtype=torch.float32, device=dev)
+        sk = torch.empty_like(flat)
+        idx = torch.empty(n, dtype=torch.int32, device=dev)
+        active = None
+        while True:
+            m = kk.shape[0]
+            b3, fl, ix, s = buf[: 3 * m].view(3, m), flat[:m], idx[:m], sk[:m]
+            for _ in range(2):
+                torch.mul(d, kk, out=b3)
+                for j, q in enumerate((qx, qy, qz)):  # scalar ops: fastest on CPU
+                    b3[j].add_(q).floor_().clamp_(0.0, top[j])
+                torch.matmul(strides, b3, out=fl[None])
+                ix.copy_(fl)
+                torch.index_select(skip, 0, ix, out=s)
+                kk.add_(s)
+            done = s == 0  # an occupied voxel (a hit) or the border (a miss): k stays put
+            n_done = int(done.count_nonzero())
+            if 2 * n_done >= m or n_done == m:
+                res = kk.masked_fill(~occ.index_select(0, ix), float("nan"))
+                if active is None:
+                    k_hit.copy_(res)
+                else:
+                    k_hit.index_copy_(0, active, res)
+                keep = (~done).nonzero(as_tuple=True)[0]
+                if keep.numel() == 0:
+                    return (k_hit * v).double()
+                active = keep if active is None else active.index_select(0, keep)
+                d = d.index_select(1, keep)
+                kk = kk.index_select(0, keep)
 
     def _refine(self, os_: torch.Tensor, ds: torch.Tensor, t1: torch.Tensor) -> torch.Tensor:
         """Sub-voxel depth: the first point of ``(t_k - v, t_k]`` inside an occupied voxel.
