@@ -314,8 +314,9 @@ class ExactCarver:
                 continue
             seen.index_add_(0, blk, torch.ones_like(blk, dtype=torch.int32))
             # sonar-frame centre of each kept block's first voxel and the per-axis steps
-            s0 = torch.einsum("nk,nkj->nj", self._block_first[blk] - tw[fr], Rw[fr]).float()
-            ax = Rw[fr].float()  # row i = sonar coords of a unit step along world axis i
+            Rk = Rw[fr]
+            s0 = ((self._block_first[blk] - tw[fr])[:, :, None] * Rk).sum(1).float()
+            ax = Rk.float()  # row i = sonar coords of a unit step along world axis i
             missed8.zero_()
             occ8.zero_()
             fbase = (fr * self.Nc).to(torch.float32)
