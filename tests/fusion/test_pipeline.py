@@ -116,3 +116,50 @@ def test_strided_acoustic_camera_sees_the_strided_pixels() -> None:
     assert torch.allclose(sub, full[2::4, 2::4], atol=1e-6)
     res = run_offline(pipe, ds.optical.frames)
     assert res[0].mode == "keyframe" and abs(res[1].s_m * pipe._last_s_m) > 0
+
+
+def test_pose_needing_backend_skips_frames_without_parallax() -> None:
+    ds = synthetic_dataset(8, path_length=0.28)  # 4 cm between frames
+    cfg = small_config(keyframes={"track_min_baseline": 0.07})
+    pipe, _ = build(ds, cfg, needs_pose=True)
+    res = run_offline(pipe, ds.optical.frames)
+    assert res[1].mode == "keyframe"
+    ref = ds.optical.frames[1].pose[:3, 3]
+    for r in res[2:]:
+        if r.mode == "dropped":
+            assert "track_min_baseline" in (r.note or "")
+    assert np.linalg.norm(ds.optical.frames[2].pose[:3, 3] - ref) < 0.07
+    assert res[2].mode == "dropped"
+    assert any(r.mode in ("track", "keyframe") for r in res[3:])
+    # a backend that needs no pose (MASt3R) ignores the setting
+    pipe2, _ = build(ds, cfg, needs_pose=False)
+    assert all(r.mode != "dropped" for r in run_offline(pipe2, ds.optical.frames))
+
+
+def test_short_components_borrow_the_scale_of_the_long_ones() -> None:
+    from sonar_mast3r.fusion import sim3
+
+    ds = synthetic_dataset(44, path_length=1.9, haze_frames=(16, 26), seed=1)
+    pipe, _ = build(ds, small_config(graph={"align_with_scale": True}))
+    run_offline(pipe, ds.optical.frames)
+    comps = pipe.graph.components()
+    assert len(comps) >= 2
+    ext = {}
+    for c in comps:
+        P = np.stack([pipe.map.keyframes[k].T_WC[:3, 3] for k in c])
+        ext[c[0]] = 2 * np.linalg.norm(P - P.mean(0), axis=1).max()
+    cut = float(np.median(list(ext.values())))
+    pipe.config.graph.align_min_extent = cut + 1e-9
+    pipe._realign()
+    scale = {c: float(sim3.scale(pipe.map.alignment[c])) for c in ext}
+    long = [c for c, e in ext.items() if e > cut]
+    short = [c for c, e in ext.items() if e <= cut]
+    assert long and short
+    want = sum(scale[c] * ext[c] for c in long) / sum(ext[c] for c in long)
+    for c in short:
+        assert scale[c] == pytest.approx(want, rel=1e-9)
+    # nothing long enough: every X is rigid
+    pipe.config.graph.align_min_extent = 100.0
+    pipe._realign()
+    for c in ext:
+        assert float(sim3.scale(pipe.map.alignment[c])) == pytest.approx(1.0, abs=1e-12)

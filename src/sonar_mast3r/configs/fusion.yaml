@@ -31,7 +31,8 @@ graph:
   edge_candidates: 3
   candidate_max_distance: 0.5
   candidate_max_angle_deg: 60.0
-  align_with_scale: false
+  align_with_scale: true     # X as Sim(3): the arm fixes what is left of the acoustic scale bias
+  align_min_extent: 0.1      # m: shorter components borrow the scale of the longer ones
 keyframes:
   filtering_mode: weighted_pointmap
   export_conf: 1.5

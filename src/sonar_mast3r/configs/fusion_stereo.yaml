@@ -6,3 +6,5 @@ thresholds:
   tau_i: 3.0     # τ_i: stereo confidences rarely exceed ~5 between neighbouring frames
   tau_c: 1.3     # τ_c
   tau_q: 2.0     # τ_q
+keyframes:
+  track_min_baseline: 0.04   # m: closer frames give the triangulating backend no parallax (C = 1)

@@ -109,6 +109,12 @@ class GraphConfig(_Cfg):
     align_with_scale: bool = Field(
         False, description="X as Sim(3) (arm sets the scale) instead of rigid (sonar sets it)"
     )
+    align_min_extent: float = Field(
+        0.1,
+        gt=0,
+        description="metres: a component whose arm camera centres span less borrows the scale "
+        "of the longer ones (align_with_scale)",
+    )
 
 
 class KeyframeConfig(_Cfg):
@@ -122,6 +128,12 @@ class KeyframeConfig(_Cfg):
         "earlier frame at least this far away (consecutive 10 Hz frames are mm apart)",
     )
     init_history: int = Field(15, gt=0, description="earlier init frames kept as partners")
+    track_min_baseline: float = Field(
+        0.0,
+        ge=0,
+        description="metres: a backend that needs a baseline skips (drops, with a note) frames "
+        "closer than this to their reference; 0 = off (MASt3R ignores it)",
+    )
     color_correction: Literal["equalize", "clahe", "none"] = "equalize"
 
 

@@ -254,6 +254,7 @@ class Pipeline:
         self.results: list[FrameResult] = []
         self.observer = observer
         self.solve_reports: list[Any] = []
+        self._colors: dict[int, np.ndarray] = {}
 
     # ------------------------------------------------------------------ helpers
     def _to_tensor(self, img: np.ndarray) -> torch.Tensor:
@@ -347,6 +348,10 @@ class Pipeline:
             T_Wf = validate_pose(frame.pose, f"frame {frame.index}", "camera pose")
         except PoseError as exc:
             return self.drop(frame, f"invalid pose: {exc.problem}")
+        if self.mode != "init" and self.model.needs_pose:
+            skip = self._short_baseline(T_Wf)
+            if skip is not None:
+                return self.drop(frame, skip)
         img = self.rectifier.image(frame.image)
         x = self._to_tensor(img)
         timer.lap("rectify")
@@ -369,6 +374,25 @@ class Pipeline:
             if res.mode == "keyframe":
                 self.observer.on_map(self)
         return res
+
+    def _short_baseline(self, T_Wf: np.ndarray) -> str | None:
+        """Why a pose-triangulating backend should skip this frame (None: process it).
+
+        Right after a keyframe the arm has moved millimetres: such a backend gets no parallax,
+        its confidences collapse to C = 1, the match fraction to 0, and the frame would push the
+        pipeline into recovery for no optical reason.
+        """
+        need = self.config.keyframes.track_min_baseline
+        if need <= 0 or self.map.last is None:
+            return None
+        ref = self._reference()
+        b = float(np.linalg.norm(ref.T_WC[:3, 3] - T_Wf[:3, 3]))
+        if b >= need:
+            return None
+        return (
+            f"baseline {1e3 * b:.0f} mm to frame {ref.frame_index} < track_min_baseline "
+            f"{1e3 * need:.0f} mm: nothing to triangulate"
+        )
 
     # ------------------------------------------------------------------ modes
     def _init_partner(self, T_Wf: np.ndarray) -> FrameState | None:
@@ -585,14 +609,42 @@ class Pipeline:
         return Factor(a.keyframe_id, b.keyframe_id, idx, self.query_idx, valid, Q, frac)  # type: ignore[arg-type]
 
     def _realign(self) -> None:
+        """The alignment ``X`` per component (paper: ``T_Wk ≈ X T̃_Wk``).
+
+        Rigid by default. With ``graph.align_with_scale`` the arm also sets the metric scale:
+        a component whose arm camera centres span at least ``graph.align_min_extent`` gets its
+        own Sim(3) ``X``; a shorter one (one keyframe, or a few close together, where a scale
+        fit is noise) gets the extent-weighted mean scale of the long ones, applied before its
+        rigid fit, or stays rigid when there is none yet.
+        """
+        g = self.config.graph
         comps = self.graph.components()
         T_arm = {k.keyframe_id: k.T_WC for k in self.map.keyframes}
+        data = []
         for comp in comps:
             T_opt = torch.stack([self.map.poses[k] for k in comp])
             T_ref = torch.as_tensor(np.stack([T_arm[k] for k in comp]), device=self.device)
-            self.map.alignment[comp[0]] = align_poses(
-                T_opt, T_ref, with_scale=self.config.graph.align_with_scale
-            )
+            c = T_ref[:, :3, 3]
+            extent = float((c - c.mean(0)).norm(dim=-1).max()) * 2.0
+            data.append((comp, T_opt, T_ref, extent))
+        fitted: dict[int, torch.Tensor] = {}
+        if g.align_with_scale:
+            for comp, T_opt, T_ref, extent in data:
+                if extent >= g.align_min_extent:
+                    fitted[comp[0]] = align_poses(T_opt, T_ref, with_scale=True)
+        s_glob = None
+        if fitted:
+            long = [(float(sim3.scale(fitted[c[0]])), e) for c, _, _, e in data if c[0] in fitted]
+            s_glob = sum(s * e for s, e in long) / sum(e for _, e in long)
+        for comp, T_opt, T_ref, _ in data:
+            X = fitted.get(comp[0])
+            if X is None and s_glob is not None:
+                S = sim3.identity(dtype=T_opt.dtype, device=T_opt.device)
+                S[7] = s_glob
+                X = sim3.mul(align_poses(sim3.mul(S, T_opt), T_ref), S)
+            if X is None:
+                X = align_poses(T_opt, T_ref, with_scale=False)
+            self.map.alignment[comp[0]] = X
             for k in comp:
                 self.map.component_of[k] = comp[0]
 
@@ -608,7 +660,10 @@ class Pipeline:
         for kf in self.map.keyframes:
             m = (kf.C_mean > conf) & torch.isfinite(kf.X).all(-1)
             P = sim3.act(self.world_pose(kf.keyframe_id).float(), kf.X[m].float())  # type: ignore[arg-type]
-            col = correct_colors(kf.image, self.config.keyframes.color_correction).reshape(-1, 3)
+            col = self._colors.get(kf.keyframe_id)  # type: ignore[arg-type]
+            if col is None:  # a keyframe's image never changes: correct it once
+                col = correct_colors(kf.image, self.config.keyframes.color_correction)
+                col = self._colors[kf.keyframe_id] = col.reshape(-1, 3)  # type: ignore[index]
             pts.append(P.cpu().numpy())
             cols.append(col[m.cpu().numpy()])
             ids.append(np.full(int(m.sum()), kf.keyframe_id, dtype=np.int32))
