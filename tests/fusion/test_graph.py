@@ -103,3 +103,46 @@ def test_align_poses_recovers_transform() -> None:
     ref_s = sim3.mul(Xs.expand(6, 8), T)
     Xest_s = graph.align_poses(T, ref_s, with_scale=True)
     assert torch.allclose(sim3.matrix(Xest_s), sim3.matrix(Xs), atol=1e-6)
+
+
+def test_packed_float32_solve_matches_float64_and_unpacked_blocks() -> None:
+    """The gated packing and float32 per-point blocks change the solution only at rounding level;
+    the packed normal blocks equal the unpacked ones (gated points carry zero weight)."""
+    g = torch.Generator().manual_seed(3)
+    Pw = torch.randn(800, 3, generator=g, dtype=torch.float64) * torch.tensor(
+        [0.2, 0.2, 0.05], dtype=torch.float64
+    )
+    T = [
+        sim3.from_matrix(torch.as_tensor(look_at(np.array(p), np.array([p[0] + 0.1, p[1], 0.0]))))
+        for p in ((-0.05, 0, 0.45), (0.0, 0.01, 0.45), (0.05, 0, 0.46))
+    ]
+    X = [(sim3.act(sim3.inv(t), Pw) + 0.002 * torch.randn(800, 3, generator=g)).float() for t in T]
+    idx = torch.arange(800)
+    valid = torch.rand(800, generator=g) > 0.3
+    Q = 1.0 + 4.0 * torch.rand(800, generator=g)
+    C = 1.0 + torch.rand(800, generator=g)
+    nodes = {k: graph.GraphNode(X[k], C) for k in range(3)}
+    sols = []
+    for dtype in ("float32", "float64"):
+        fg = graph.FactorGraph(graph.GraphParams(max_iters=6, block_dtype=dtype, C_conf=1.2))
+        for a, b in ((0, 1), (1, 2), (0, 2)):
+            fg.add_factor(graph.Factor(a, b, idx, idx, valid, Q))
+        est = {
+            k: (T[k] if k == 0 else _perturbed(T[k], torch.Generator().manual_seed(k)))
+            for k in range(3)
+        }
+        fg.optimize(est, nodes)
+        sols.append(est)
+    for k in (1, 2):
+        assert sim3.log(sim3.relative(sols[0][k], sols[1][k])).abs().max() < 1e-6
+    p = graph.GraphParams(C_conf=1.2)
+    fac = graph.Factor(0, 1, idx, idx, valid, Q)
+    packed = graph._pack_factors([fac], nodes, p, torch.float64)
+    assert packed[0].shape[-1] == int(graph._gate(valid, Q, C, C, p).sum())
+    sR, t = graph._linear_part(sim3.relative(T[0], T[1])[None])
+    Hp, gp, cp = graph._normal_blocks(sR, t, *packed, p.huber)
+    Hu, gu, cu = graph.factor_linear_system(
+        T[0][None], T[1][None], X[0][None], X[1][None], C[None], C[None], valid[None], Q[None], p
+    )
+    assert torch.allclose(Hp, Hu, rtol=1e-9) and torch.allclose(gp, gu, rtol=1e-9, atol=1e-9)
+    assert torch.allclose(cp, cu, rtol=1e-9)

@@ -90,3 +90,38 @@ def test_scharr_gradients_equal_the_cross_correlation() -> None:
         .permute(0, 2, 3, 1)
     )
     assert torch.allclose(gx, ref_x, atol=1e-6) and torch.allclose(gy, ref_y, atol=1e-6)
+
+
+def test_lm_variants_agree_on_the_scene() -> None:
+    """Bilinear-interpolant Jacobian, upstream's Scharr Jacobian, with and without the early exit:
+    same validity and (up to a rare boundary pixel) the same integer matches."""
+    cam, X1, X2, D1, D2 = _pair()
+    q = matching.stride_queries(cam.height, cam.width, 2)
+    args = (X1[None].float(), X2[None].float(), D1[None], D2[None])
+    ref = matching.match(*args, query_idx=q, params=matching.MatchingParams(jacobian="scharr"))
+    assert ref.valid.float().mean() > 0.6
+    for params in (
+        matching.MatchingParams(),
+        matching.MatchingParams(freeze_step=0.0),
+        matching.MatchingParams(jacobian="scharr", freeze_step=0.0),
+    ):
+        res = matching.match(*args, query_idx=q, params=params)
+        assert torch.equal(res.valid, ref.valid)
+        v = ref.valid
+        assert (res.idx[v] == ref.idx[v]).float().mean() > 0.99
+
+
+def test_iter_proj_batched_equals_single() -> None:
+    """Batched problems (B = 2) give the per-problem results (early-exit bookkeeping per point)."""
+    cam, X1, X2, _, _ = _pair()
+    H, W = cam.height, cam.width
+    q = matching.stride_queries(H, W, 3)
+    rays = torch.stack((X1, X1.flip(1))).float()  # the second problem is mirrored
+    tg = torch.stack((X2.reshape(-1, 3)[q], X2.flip(1).reshape(-1, 3)[q])).float()
+    tg = tg / tg.norm(dim=-1, keepdim=True)
+    p0 = torch.stack((q % W, q // W), -1).float().expand(2, -1, -1)
+    p, conv = matching.iter_proj(rays, tg, p0)
+    for b in range(2):
+        pb, cb = matching.iter_proj(rays[b : b + 1], tg[b : b + 1], p0[b : b + 1])
+        assert torch.equal(conv[b], cb[0])
+        assert torch.allclose(p[b][conv[b]], pb[0][cb[0]], atol=1e-4)
