@@ -4,8 +4,8 @@ Carving marks a voxel occupied when ``occ / obs`` passes the ratio threshold (1 
 rate, 0.5 by default). The sonar's 20 deg elevation aperture smears every return over an arc, so
 the voxels in front of a surface pass that threshold from some viewpoints too: the binary grid is
 thicker than the surface and its first voxel along a camera ray lies in front of it. On the
-simulated tank (5 cm voxels, exact ground truth) the binary first hit is 21 % short of the true
-ray length (median; interquartile 0.65-0.89 of the truth), which biases the fusion's metric scale
+simulated tank (5 cm voxels, exact ground truth) the binary first hit is 17 % short of the true
+ray length (median; interquartile 0.69-0.93 of the truth), which biases the fusion's metric scale
 ``s_m`` by as much.
 
 Voxels *on* the surface are seen occupied from (almost) every viewpoint, those in front of it
