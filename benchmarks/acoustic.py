@@ -3,7 +3,8 @@
 Prints frames/s (carving only: preprocessing + voxel update, file loading excluded) for the
 ``exact`` and ``reference`` modes at 5 cm and 1 cm, on CPU with 1 and 2 threads and on CUDA
 when available, then the time to render a 512x384 acoustic depth image from the 5 cm grid
-(CPU with 1 and 2 threads: wall clock and CPU time of this process).
+(CPU with 1 and 2 threads, over the recording's camera poses: wall clock and CPU time of this
+process).
 
 Besides wall-clock frames/s it prints frames per CPU-second of this process, which stays
 meaningful when other jobs share the machine.
@@ -17,6 +18,7 @@ import argparse
 import time
 from pathlib import Path
 
+import cv2
 import numpy as np
 import torch
 
@@ -71,6 +73,7 @@ def main() -> None:
         for threads in [1, 2] if device == "cpu" else [None]:
             if threads:
                 torch.set_num_threads(threads)
+                cv2.setNumThreads(threads)  # the exact mode's host-side image ops
             for mode in ("exact", "reference"):
                 for voxel in (0.05, 0.01):
                     limit = args.max_frames
@@ -92,36 +95,37 @@ def main() -> None:
                         flush=True,
                     )
     torch.set_num_threads(2)
+    cv2.setNumThreads(2)
 
     if grid5 is None:
         grid5 = carve_once(ds, "exact", 0.05, "cpu", None)[3].grid
     cam = ds.optical.camera.scaled(512, 384)
-    T = ds.optical.frames[0].pose
+    poses = [f.pose for f in ds.optical.frames]
     for device in devices:
         for threads in [1, 2] if device == "cpu" else [None]:
             if threads:
                 torch.set_num_threads(threads)
             r = DepthRenderer(grid5, cam, device=device)
-            r.render(T)
+            r.render(poses[0])
             times, cpu_times = [], []
-            for _ in range(10):
+            for i in range(12):  # every camera pose of the recording in turn
                 if device == "cuda":
                     torch.cuda.synchronize()
                 t1, c1 = time.perf_counter(), time.process_time()
-                d = r.render(T)
+                d = r.render(poses[i % len(poses)])
                 if device == "cuda":
                     torch.cuda.synchronize()
                 times.append(time.perf_counter() - t1)
                 cpu_times.append(time.process_time() - c1)
             t1 = time.perf_counter()
-            render_depth(grid5, cam, T, device=device)
+            render_depth(grid5, cam, poses[0], device=device)
             once = time.perf_counter() - t1
             valid = float(torch.isfinite(d).float().mean())
             label = f"{device}" + (f" x{threads}" if threads else "")
             print(
                 f"depth render 512x384 from the 5 cm grid on {label}: median "
                 f"{np.median(times) * 1e3:.1f} ms per frame with a DepthRenderer "
-                f"({np.median(cpu_times) * 1e3:.1f} ms CPU time), "
+                f"({np.median(cpu_times) * 1e3:.1f} ms CPU time, min {min(cpu_times) * 1e3:.1f}), "
                 f"{once * 1e3:.1f} ms for a one-off render_depth ({valid:.0%} pixels hit)"
             )
     torch.set_num_threads(2)

@@ -126,7 +126,19 @@ class ExactCarver:
         self._origin64 = torch.as_tensor(np.asarray(spec.origin, dtype=np.float64), device=dev)
         self._block_centre32 = (self._block_centre - self._origin64).T.float().contiguous()
         ar = torch.arange(k, device=dev, dtype=torch.float32) * v
-        self._ar = ar
+        # sub-blocks: blocks of even edge >= 4 split into 8 octants of edge h = k / 2; each
+        # octant's lattice offsets are slices of the block's (same float32 values)
+        self.h = k // 2 if k >= 4 and k % 2 == 0 else k
+        m = k // self.h
+        self.n_sub = m**3
+        octs = [(i, j, q) for i in range(m) for j in range(m) for q in range(m)]
+        self._sub_ar = [tuple(ar[o * self.h : (o + 1) * self.h] for o in oct_) for oct_ in octs]
+        self._sub_offset = torch.tensor(
+            [[(o * self.h + (self.h - 1) / 2) * v for o in oct_] for oct_ in octs],
+            dtype=torch.float32,
+            device=dev,
+        )
+        self.sub_radius = math.sqrt(3) * (self.h - 1) * v / 2
         self.extra = {"block_size": k, "footprint_halfwidth_bins": self.hr, "beam_pool": self.sb}
 
     # ---------------------------------------------------------------------------------------
@@ -250,61 +262,68 @@ class ExactCarver:
             )
         return torch.from_numpy(out_flat.view(np.bool_)).to(self.device)
 
-    def _keep_blocks(self, Rw: torch.Tensor, tw: torch.Tensor):
-        """(frame, block) pairs whose block may intersect the frustum (conservative), and
-        whether the block lies entirely inside it.
+    def _classify(self, sx, sy, sz, radius: float):
+        """Conservative frustum test of balls (sonar-frame centres, float32, any shape):
+        (may intersect, lies entirely inside).
 
-        Float32 (B, n_blocks) rows per sonar axis, from block centres relative to the grid
-        origin; every test is a signed distance compared with the block radius (plus 0.1 mm,
-        far above the float32 error), so kept blocks are a superset and full blocks a subset
-        of the exact answer.
+        Every test is a signed distance compared with the radius plus 0.1 mm (far above the
+        float32 error), so "may intersect" is a superset and "inside" a subset of the
+        exact answer.
         """
-        o = self._origin64
-        R32 = Rw.float()
-        # s = R^T (c - t): (B, 3, n) = (B, 3, 3) @ (3, n) - (B, 3, 1)
-        t32 = torch.einsum("bkj,bk->bj", Rw, tw - o).float()
-        s = torch.matmul(R32.transpose(1, 2), self._block_centre32)
-        s.sub_(t32[:, :, None])
-        sx, sy, sz = s.unbind(1)
-        rho = self.block_radius + 1e-4
+        rho = radius + 1e-4
         h = torch.hypot(sx, sy)
         d = torch.hypot(h, sz)
         keep = (d < self.r_max + rho) & (d >= self.r_min - rho)
-        sz = sz.abs()
         ca, sa = math.cos(self.half_ap), math.sin(self.half_ap)
-        el_dist = sz * ca - h * sa  # signed distance to the elevation cone (> 0 outside)
+        el_dist = sz.abs() * ca - h * sa  # signed distance to the elevation cone (> 0 outside)
         keep &= el_dist < rho
         full = (d < self.r_max - rho) & (d > self.r_min + rho) & (el_dist < -rho)
         if self.half_fov < math.pi / 2:
             ca, sa = math.cos(self.half_fov), math.sin(self.half_fov)
             # signed distances to the two azimuth planes through the sonar (> 0 outside)
-            left = ca * sy - sa * sx
-            right = -ca * sy - sa * sx
-            az = torch.maximum(left, right)
+            az = torch.maximum(ca * sy - sa * sx, -ca * sy - sa * sx)
             keep &= az < rho
             full &= az < -rho
         else:
             full &= False
+        return keep, full
+
+    def _keep_blocks(self, Rw: torch.Tensor, tw: torch.Tensor):
+        """(frame, block) pairs whose block may intersect the frustum, and whether the block
+        lies entirely inside it (:meth:`_classify` of the blocks' bounding balls, from float32
+        (B, 3, n_blocks) centres relative to the grid origin)."""
+        o = self._origin64
+        # s = R^T (c - t): (B, 3, n) = (B, 3, 3) @ (3, n) - (B, 3, 1)
+        t32 = torch.einsum("bkj,bk->bj", Rw, tw - o).float()
+        s = torch.matmul(Rw.float().transpose(1, 2), self._block_centre32)
+        s.sub_(t32[:, :, None])
+        keep, full = self._classify(*s.unbind(1), self.block_radius)
         fr, blk = keep.nonzero(as_tuple=True)
         return fr, blk, full[fr, blk]
 
     def run(self, images, poses: np.ndarray, *, progress: bool = False):
-        """Carve frames; returns int32 obs, occ counts (X, Y, Z) on the device."""
+        """Carve frames; returns int32 obs, occ counts (X, Y, Z) on the device.
+
+        Blocks of even edge k >= 4 are cut into 8 sub-blocks of edge h = k / 2 when they
+        straddle the frustum's boundary: sub-blocks entirely inside skip the per-voxel
+        tests, sub-blocks entirely outside are skipped. Counts are kept per sub-block type
+        t (its octant in the block): (n_sub, h^3, n_blocks).
+        """
         from sonar_mast3r.acoustic._progress import batches
 
         dev = self.device
-        k = self.k
+        h, n_sub = self.h, self.n_sub
         nblocks = int(np.prod(self.nb))
-        # voxel-major (k^3, n_blocks) counts: obs = (frames whose frustum may touch the
-        # block) - (of those, frames that missed the voxel); per-batch uint8 partial counts
-        seen = torch.zeros(nblocks, dtype=torch.int32, device=dev)
-        missed = torch.zeros((k**3, nblocks), dtype=torch.int32, device=dev)
-        occ = torch.zeros((k**3, nblocks), dtype=torch.int32, device=dev)
-        missed8 = torch.zeros((k**3, nblocks), dtype=torch.uint8, device=dev)
-        occ8 = torch.zeros((k**3, nblocks), dtype=torch.uint8, device=dev)
+        # obs = (frames whose frustum may touch the sub-block) - (of those, frames that
+        # missed the voxel); per-batch uint8 partial counts
+        seen = torch.zeros((n_sub, nblocks), dtype=torch.int32, device=dev)
+        missed = torch.zeros((n_sub, h**3, nblocks), dtype=torch.int32, device=dev)
+        occ = torch.zeros((n_sub, h**3, nblocks), dtype=torch.int32, device=dev)
+        missed8 = torch.zeros((n_sub, h**3, nblocks), dtype=torch.uint8, device=dev)
+        occ8 = torch.zeros((n_sub, h**3, nblocks), dtype=torch.uint8, device=dev)
         # uint8 batch counts (< 256 frames) and float32-exact table indices (< 2^24)
         batch = max(1, min(self.config.batch_frames, 255, ((1 << 24) - 2) // (self.R * self.Nc)))
-        per_chunk = max(1, CHUNK_VOXELS // k**3)
+        per_chunk = max(1, CHUNK_VOXELS // h**3)
         for sl in batches(len(images), batch, progress, "exact carving"):
             table = self.lookup_images(images[sl])  # flat, one trailing False (the guard)
             T = torch.as_tensor(poses[sl], device=dev)
@@ -312,45 +331,60 @@ class ExactCarver:
             fr, blk, full = self._keep_blocks(Rw, tw)
             if fr.numel() == 0:
                 continue
-            seen.index_add_(0, blk, torch.ones_like(blk, dtype=torch.int32))
             # sonar-frame centre of each kept block's first voxel and the per-axis steps
             Rk = Rw[fr]
             s0 = ((self._block_first[blk] - tw[fr])[:, :, None] * Rk).sum(1).float()
             ax = Rk.float()  # row i = sonar coords of a unit step along world axis i
+            # per (pair, sub-block): 0 skip, 1 test every voxel, 2 inside
+            cls = torch.where(full, 2, 1).to(torch.uint8)[:, None].expand(-1, n_sub)
+            if n_sub > 1:
+                part = (~full).nonzero(as_tuple=True)[0]
+                # sub-block centres: first voxel + (octant * h + (h - 1) / 2) voxels per axis
+                c = s0[part, None, :] + torch.einsum(
+                    "tj,kjd->ktd", self._sub_offset, ax[part]
+                )  # (P, 8, 3)
+                kp, fp = self._classify(c[..., 0], c[..., 1], c[..., 2], self.sub_radius)
+                cls = cls.clone()
+                cls[part] = torch.where(fp, 2, torch.where(kp, 1, 0)).to(torch.uint8)
+            seen.index_add_(1, blk, (cls > 0).T.to(torch.int32))
             missed8.zero_()
             occ8.zero_()
             fbase = (fr * self.Nc).to(torch.float32)
             row_stride = float((sl.stop - sl.start) * self.Nc)
-            for is_full in (False, True):
-                sel = (full == is_full).nonzero(as_tuple=True)[0]
-                for c0 in range(0, sel.numel(), per_chunk):
-                    ix = sel[c0 : c0 + per_chunk]
-                    outside, hit = self._chunk(
-                        s0[ix], ax[ix], fbase[ix], table, row_stride, tests=not is_full
-                    )
-                    if outside is not None:
-                        missed8.index_add_(1, blk[ix], outside)
-                    occ8.index_add_(1, blk[ix], hit)
+            for t in range(n_sub):
+                offs = self._sub_ar[t]
+                for kind in (1, 2):
+                    sel = (cls[:, t] == kind).nonzero(as_tuple=True)[0]
+                    for c0 in range(0, sel.numel(), per_chunk):
+                        ix = sel[c0 : c0 + per_chunk]
+                        outside, hit = self._chunk(
+                            s0[ix], ax[ix], fbase[ix], table, row_stride, offs, tests=kind == 1
+                        )
+                        if outside is not None:
+                            missed8[t].index_add_(1, blk[ix], outside)
+                        occ8[t].index_add_(1, blk[ix], hit)
             missed += missed8  # per-batch uint8 counts (a batch has < 256 frames)
             occ += occ8
-        obs = seen[None, :] - missed
+        obs = seen[:, None, :] - missed
         return self._unblock(obs), self._unblock(occ)
 
-    def _chunk(self, s0c, axc, fbase, table, row_stride: float, tests: bool = True):
-        """Frustum test and lookup for the voxels of K kept blocks: uint8 (k^3, K) flags of
-        voxels outside the frustum (None for blocks known to be inside) and of hits.
+    def _chunk(self, s0c, axc, fbase, table, row_stride: float, offs, tests: bool = True):
+        """Frustum test and lookup for the voxels of a (sub-)block lattice of K kept blocks:
+        uint8 (h^3, K) flags of voxels outside the frustum (None for lattices known to be
+        inside) and of hits. ``offs``: the lattice's voxel offsets (metres) per world axis.
 
-        Voxel-major (k, k, k, K) float32 arithmetic, in place where possible: the long
+        Voxel-major (h, h, h, K) float32 arithmetic, in place where possible: the long
         innermost axis keeps every op vectorized.
         """
-        ar = self._ar[:, None]
-        K, k = s0c.shape[0], self.k
+        oa, ob, oc = (o[:, None] for o in offs)
+        K = s0c.shape[0]
+        n = oa.shape[0] * ob.shape[0] * oc.shape[0]
         comp = []
         for j in range(3):  # s_j = s0_j + a*e_aj + b*e_bj + c*e_cj (broadcast, left to right)
-            sj = (s0c[None, :, j] + ar * axc[None, :, 0, j])[:, None, :]
-            sj = (sj + ar * axc[None, :, 1, j])[:, :, None, :]
-            sj = sj + ar * axc[None, :, 2, j]
-            comp.append(sj.reshape(k**3, K))
+            sj = (s0c[None, :, j] + oa * axc[None, :, 0, j])[:, None, :]
+            sj = (sj + ob * axc[None, :, 1, j])[:, :, None, :]
+            sj = sj + oc * axc[None, :, 2, j]
+            comp.append(sj.reshape(n, K))
         sx, sy, sz = comp
         h2 = sx * sx
         h2.addcmul_(sy, sy)
@@ -379,15 +413,16 @@ class ExactCarver:
         t1.add_(r2, alpha=row_stride).add_(fbase)
         if tests:
             t1.masked_fill_(outside, float(table.numel() - 1))  # the guard reads False
-        hit = table.index_select(0, t1.to(torch.int32).reshape(-1)).reshape(k**3, K)
+        hit = table.index_select(0, t1.to(torch.int32).reshape(-1)).reshape(n, K)
         return (outside.view(torch.uint8) if tests else None), hit.view(torch.uint8)
 
     def _unblock(self, counts: torch.Tensor) -> torch.Tensor:
-        """Blocked (k^3, n_blocks) counts -> dense (X, Y, Z)."""
-        k = self.k
+        """Blocked (n_sub, h^3, n_blocks) counts -> dense (X, Y, Z)."""
+        k, h = self.k, self.h
         nx, ny, nz = self.nb
-        dense = counts.reshape(k, k, k, nx, ny, nz).permute(3, 0, 4, 1, 5, 2)
-        dense = dense.reshape(nx * k, ny * k, nz * k)
+        m = k // h  # sub-blocks per block edge (1 or 2)
+        dense = counts.reshape(m, m, m, h, h, h, nx, ny, nz)
+        dense = dense.permute(6, 0, 3, 7, 1, 4, 8, 2, 5).reshape(nx * k, ny * k, nz * k)
         X, Y, Z = self.spec.shape
         return dense[:X, :Y, :Z].contiguous()
 
