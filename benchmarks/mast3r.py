@@ -9,8 +9,10 @@ Measures, for a 512x384 pair (batch 1, both views 512 wide x 384 high):
   keyframe whose encoding is cached;
 * ``symmetric``: two decoder passes from cached encodings (a backend edge).
 
-Each figure is the median of ``--runs`` timed runs after ``--warmup`` untimed ones. CPU:
-``python benchmarks/mast3r.py --threads 2``. GPU: ``--device cuda --dtype bf16 [--compile]``
+Each figure is the median of ``--runs`` timed runs after ``--warmup`` untimed ones, as wall
+time and as process CPU time (all threads; less sensitive to other jobs on a shared host), with
+the 1-minute load average. CPU: ``python benchmarks/mast3r.py --threads 1,2`` sweeps thread
+counts. GPU: ``--device cuda --dtype bf16 [--compile]``
 (the target for ``track`` on an H100 is <= 30 ms). Reference anchor (spec-mast3r-model.md
 §14): ~14 s per pair on a 2-core Xeon in float32.
 """
@@ -18,7 +20,6 @@ Each figure is the median of ``--runs`` timed runs after ``--warmup`` untimed on
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import resource
 import statistics
@@ -52,19 +53,22 @@ def timed(fn: Callable[[], object], runs: int, warmup: int, sync: Callable[[], N
     for _ in range(warmup):
         fn()
         sync()
-    times, cpu = [], []
+    times, cpu, load = [], [], []
     for _ in range(runs):
         t0, c0 = time.perf_counter(), time.process_time()
         fn()
         sync()
         times.append(time.perf_counter() - t0)
         cpu.append(time.process_time() - c0)
+        load.append(os.getloadavg()[0])
     # Process CPU time (all threads) is less sensitive to other load on a shared host than
     # wall time; on an idle machine wall ~ cpu / threads.
     return {
         "median_s": statistics.median(times),
         "min_s": min(times),
         "cpu_s": statistics.median(cpu),
+        "cpu_min_s": min(cpu),
+        "load_1min": statistics.median(load),
         "runs": times,
     }
 
@@ -74,7 +78,11 @@ def main() -> None:
     ap.add_argument("--device", default="cpu")
     ap.add_argument("--dtype", default="fp32", choices=["fp32", "bf16", "fp16"])
     ap.add_argument("--compile", action="store_true", help="torch.compile encoder and decoder")
-    ap.add_argument("--threads", type=int, default=0, help="torch threads (0: leave default)")
+    ap.add_argument(
+        "--threads",
+        default="0",
+        help="torch thread counts to sweep, comma-separated, e.g. 1,2 (0: leave the default)",
+    )
     ap.add_argument(
         "--channels-last",
         choices=["auto", "on", "off"],
@@ -91,8 +99,7 @@ def main() -> None:
     ap.add_argument("--json", help="also write the figures to this JSON file")
     args = ap.parse_args()
 
-    if args.threads:
-        torch.set_num_threads(args.threads)
+    thread_counts = [int(t) for t in args.threads.split(",")]
     dev = resolve_device(args.device)
     t0 = time.perf_counter()
     net = random_model(dev)
@@ -117,29 +124,46 @@ def main() -> None:
         "track": lambda: be.predict_encoded(be.encode(img1), key),
         "symmetric": lambda: (be.predict_encoded(frame, key), be.predict_encoded(key, frame)),
     }
-    results = {
+    results: dict = {
         "device": str(dev),
         "device_name": torch.cuda.get_device_name(dev) if dev.type == "cuda" else "cpu",
-        "threads": torch.get_num_threads(),
+        "cpu_count": os.cpu_count(),
         "dtype": args.dtype,
         "compile": args.compile,
         "channels_last": net.downstream_head1.dpt.memory_format == torch.channels_last,
         "size_wh": [args.width, args.height],
         "torch": torch.__version__,
         "build_s": build_s,
+        "by_threads": {},
     }
-    for name in args.only.split(","):
-        r = timed(measures[name], args.runs, args.warmup, sync)
-        results[name] = r
-        print(
-            f"{name:>10}: median {r['median_s']:.3f} s  (min {r['min_s']:.3f} s, "
-            f"process CPU {r['cpu_s']:.1f} s, load {os.getloadavg()[0]:.1f})",
-            flush=True,
-        )
+    rows = []
+    for nt in thread_counts:
+        if nt:
+            torch.set_num_threads(nt)
+        nt = torch.get_num_threads()
+        per = results["by_threads"].setdefault(str(nt), {})
+        for name in args.only.split(","):
+            r = timed(measures[name], args.runs, args.warmup, sync)
+            per[name] = r
+            rows.append((nt, name, r))
+            print(
+                f"threads {nt} {name:>10}: wall median {r['median_s']:.2f} s "
+                f"(min {r['min_s']:.2f}), process CPU {r['cpu_s']:.2f} s "
+                f"(min {r['cpu_min_s']:.2f}), load {r['load_1min']:.1f}",
+                flush=True,
+            )
     results["peak_rss_mib"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     if dev.type == "cuda":
         results["peak_cuda_mib"] = torch.cuda.max_memory_allocated(dev) / 2**20
-    print(json.dumps({k: v for k, v in results.items() if not isinstance(v, dict)}))
+    print(f"\n{args.width}x{args.height}, {args.dtype}, compile={args.compile}, {dev}")
+    print("| threads | measure | wall median (s) | wall min (s) | process CPU (s) | load |")
+    print("|---|---|---|---|---|---|")
+    for nt, name, r in rows:
+        print(
+            f"| {nt} | {name} | {r['median_s']:.2f} | {r['min_s']:.2f} | {r['cpu_s']:.2f} "
+            f"| {r['load_1min']:.1f} |"
+        )
+    print(f"peak RSS {results['peak_rss_mib']:.0f} MiB; reference anchor ~14 s wall per pair")
     if args.json:
         from sonar_mast3r.io.atomic import write_json
 
