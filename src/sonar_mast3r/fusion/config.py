@@ -91,6 +91,14 @@ class MatchingConfig(_Cfg):
     query_stride: int = Field(
         2, ge=1, description="match every k-th pixel of the keyframe in u and v (1 = all)"
     )
+    jacobian: Literal["bilinear", "scharr"] = Field(
+        "bilinear",
+        description="LM Jacobian: of the bilinear ray interpolant (fast) or sampled Scharr "
+        "gradients (spec §5.5)",
+    )
+    freeze_step: float = Field(
+        1e-3, ge=0, description="pixels: converged points whose last step was smaller stop early"
+    )
 
 
 class GraphConfig(_Cfg):
@@ -106,6 +114,9 @@ class GraphConfig(_Cfg):
     )
     candidate_max_distance: float = Field(0.5, gt=0, description="metres between camera centres")
     candidate_max_angle_deg: float = Field(60.0, gt=0, le=180)
+    block_dtype: Literal["float32", "float64"] = Field(
+        "float32", description="per-point residuals and Jacobians (the system is float64)"
+    )
     align_with_scale: bool = Field(
         False, description="X as Sim(3) (arm sets the scale) instead of rigid (sonar sets it)"
     )

@@ -237,11 +237,19 @@ class Pipeline:
                 huber=g.huber,
                 Q_conf=th.tau_q,
                 C_conf=th.tau_c,
+                block_dtype=g.block_dtype,
             )
         )
         m = config.matching
         self.match_params = MatchingParams(
-            m.max_iter, m.lambda_init, m.convergence_thresh, m.dist_thresh, m.radius, m.dilation_max
+            m.max_iter,
+            m.lambda_init,
+            m.convergence_thresh,
+            m.dist_thresh,
+            m.radius,
+            m.dilation_max,
+            jacobian=m.jacobian,
+            freeze_step=m.freeze_step,
         )
         self.query_idx = stride_queries(self.H, self.W, m.query_stride, self.device)
         self.map = KeyframeMap()
