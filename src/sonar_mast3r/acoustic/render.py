@@ -213,7 +213,7 @@ class DepthRenderer:
         axis = torch.matmul(T_rot, self._cone_axis.T).permute(1, 0, 2).contiguous()  # (3,P,T)
         chord = self._cone_chord
         inv = 1.0 / (1.0 + chord)
-        hi = torch.as_tensor(self.shape, device=dev, dtype=torch.float32) + 1.0
+        hi = tuple(float(c) + 1.0 for c in self.shape)  # last padded voxel per axis
         P, nt = axis.shape[1], axis.shape[2]
         t = torch.zeros((P, nt), dtype=torch.float32, device=dev)
         b0 = torch.empty_like(t)
@@ -223,11 +223,11 @@ class DepthRenderer:
         for it in range(CONE_ITERATIONS):
             # voxel of the axis point, clamped into the padded grid (a point outside is
             # farther from every occupied cube than its projection onto the box)
-            torch.addcmul(q0[0], axis[0], t, out=b0).clamp_(0.0, float(hi[0])).floor_()
+            torch.addcmul(q0[0], axis[0], t, out=b0).clamp_(0.0, hi[0]).floor_()
             torch.mul(b0, sx, out=fl)
-            torch.addcmul(q0[1], axis[1], t, out=b0).clamp_(0.0, float(hi[1])).floor_()
+            torch.addcmul(q0[1], axis[1], t, out=b0).clamp_(0.0, hi[1]).floor_()
             fl.add_(b0, alpha=sy)
-            torch.addcmul(q0[2], axis[2], t, out=b0).clamp_(0.0, float(hi[2])).floor_()
+            torch.addcmul(q0[2], axis[2], t, out=b0).clamp_(0.0, hi[2]).floor_()
             fl.add_(b0)
             ix.copy_(fl)
             torch.index_select(self._gap_padded, 0, ix.reshape(-1), out=step.reshape(-1))
