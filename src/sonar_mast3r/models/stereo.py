@@ -134,9 +134,11 @@ def default_config_path() -> Path:
 
 def to_gray(img: torch.Tensor) -> np.ndarray:
     """(B, 3, H, W) image in [-1, 1] -> (B, H, W) float32 luma in [0, 1] (numpy, CPU)."""
-    w = img.new_tensor(_LUMA).view(1, 3, 1, 1)
-    g = ((img.clamp(-1, 1) + 1) * 0.5 * w).sum(1)
-    return np.ascontiguousarray(g.detach().cpu().numpy(), dtype=np.float32)
+    w = img.new_tensor(_LUMA)
+    c = img.detach().clamp(-1, 1).add_(1).mul_(0.5).unbind(1)
+    # Channels summed in order without a reduction kernel (a strided 3-term sum is slow).
+    g = (c[0] * w[0]).add_(c[1] * w[1]).add_(c[2] * w[2])
+    return np.ascontiguousarray(g.cpu().numpy(), dtype=np.float32)
 
 
 def _dct3_ac() -> list[tuple[int, int]]:
@@ -174,13 +176,22 @@ def _ncc_planes(g: np.ndarray, sigma: float, r: int) -> list[np.ndarray]:
 
 def _norm(planes: list[np.ndarray]) -> np.ndarray:
     acc = planes[0] * planes[0]
+    tmp = np.empty_like(acc)
     for p in planes[1:]:
-        acc += p * p
-    return np.sqrt(acc)
+        acc += np.multiply(p, p, out=tmp)
+    return np.sqrt(acc, out=acc)
+
+
+def _inv_sqrt_count(n: int) -> np.ndarray:
+    """``[0, 1, 1/sqrt(2), ..., 1/sqrt(n)]`` (float32): the block rescaling by live count."""
+    c = np.arange(n + 1, dtype=np.float32)
+    return np.where(c > 0, 1.0 / np.sqrt(np.maximum(c, 1.0)), 0.0).astype(np.float32)
 
 
 def dense_descriptors(
-    gray: np.ndarray, scales: tuple[tuple[float, int], ...] = ((1.0, 1), (2.0, 2), (4.0, 4))
+    gray: np.ndarray,
+    scales: tuple[tuple[float, int], ...] = ((1.0, 1), (2.0, 2), (4.0, 4)),
+    out: np.ndarray | None = None,
 ) -> np.ndarray:
     """Fixed multi-scale normalised-patch descriptors, (H, W) gray -> (H, W, 8 * S), unit norm.
 
@@ -196,11 +207,12 @@ def dense_descriptors(
     ``(2, 2)`` is ``(1, 1)`` at half resolution) and upsampled bilinearly, which is cheaper and
     nearly identical because those blocks vary smoothly. Borders are reflected. A block with
     no contrast is zero (the others are rescaled to keep unit norm); a pixel with no contrast
-    at any scale gets the constant unit vector.
+    at any scale gets the constant unit vector. ``out``: optional C-contiguous (H, W, 8 * S)
+    float32 array to write into (returned).
     """
     H, W = gray.shape
     pyramid = [np.ascontiguousarray(gray, dtype=np.float32)]
-    blocks, live = [], []
+    blocks, count = [], None
     for sigma, r in scales:
         lvl = _pyramid_level(sigma, r)
         while len(pyramid) <= lvl:
@@ -213,16 +225,22 @@ def dense_descriptors(
             planes = [cv2.resize(p, (W, H), interpolation=cv2.INTER_LINEAR) for p in planes]
         n = _norm(planes)
         ok = n > 1e-6
-        inv = np.where(ok, 1.0 / np.maximum(n, 1e-6), 0.0).astype(np.float32)
+        # 1 / n where the block has contrast, else 0 (no division by ~0).
+        inv = np.divide(np.float32(1.0), n, out=np.zeros_like(n), where=ok)
         blocks.append((planes, inv))
-        live.append(ok)
-    count = np.sum(live, axis=0, dtype=np.float32)
-    total = np.where(count > 0, 1.0 / np.sqrt(np.maximum(count, 1.0)), 0.0).astype(np.float32)
-    out = np.empty((H, W, 8 * len(scales)), np.float32)
-    for s, (planes, inv) in enumerate(blocks):
-        scale = inv * total
-        out[..., 8 * s : 8 * s + 8] = cv2.merge([p * scale for p in planes])
-    out[count == 0] = np.float32(1.0 / math.sqrt(out.shape[-1]))
+        count = ok.astype(np.uint8) if count is None else count + ok
+    total = _inv_sqrt_count(len(scales))[count]
+    for planes, inv in blocks:
+        scale = np.multiply(inv, total, out=inv)
+        for p in planes:
+            np.multiply(p, scale, out=p)
+    if out is None:
+        out = np.empty((H, W, 8 * len(scales)), np.float32)
+    # One interleaving pass of all S * 8 planes into the (H, W, 8 S) layout.
+    cv2.merge([p for planes, _ in blocks for p in planes], out)
+    dead = count == 0
+    if dead.any():
+        out[dead] = np.float32(1.0 / math.sqrt(out.shape[-1]))
     return out
 
 
@@ -565,25 +583,27 @@ class StereoModel(PointmapModel):
         gray = to_gray(img)
         _, H, W = gray.shape
         h, w = self._flow_size(H, W)
-        flow_images, D, w_tex = [], [], []
-        for g in gray:
+        B = gray.shape[0]
+        flow_images = []
+        D = np.empty((B, H, W, cfg.desc_dim), np.float32)
+        w_tex = np.empty((B, H, W), np.float32)
+        for k, g in enumerate(gray):
             small = g if (h, w) == (H, W) else cv2.resize(g, (w, h), interpolation=cv2.INTER_AREA)
             f = small
             if cfg.flow_normalize:
                 lo, hi = np.percentile(small, (1, 99))
                 f = (small - lo) / max(hi - lo, 1e-3)
             flow_images.append(np.clip(f * 255.0 + 0.5, 0, 255).astype(np.uint8))
-            D.append(dense_descriptors(g, cfg.desc_scales))
+            dense_descriptors(g, cfg.desc_scales, out=D[k])
             wt = texture_weight(small, cfg, w / W)
-            w_tex.append(
-                cv2.resize(wt, (W, H), interpolation=cv2.INTER_LINEAR)
-                if wt.shape != g.shape
-                else wt
-            )
+            if wt.shape != g.shape:
+                cv2.resize(wt, (W, H), w_tex[k], interpolation=cv2.INTER_LINEAR)
+            else:
+                w_tex[k] = wt
         feats = StereoFeatures(
             flow_images=flow_images,
-            D=torch.from_numpy(np.stack(D)).to(self.device),
-            w_tex=torch.from_numpy(np.stack(w_tex)).to(self.device),
+            D=torch.from_numpy(D).to(self.device),
+            w_tex=torch.from_numpy(w_tex).to(self.device),
         )
         return EncodedImage(image=img, features=feats)
 
