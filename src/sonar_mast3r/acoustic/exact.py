@@ -132,6 +132,7 @@ class ExactCarver:
         m = k // self.h
         self.n_sub = m**3
         octs = [(i, j, q) for i in range(m) for j in range(m) for q in range(m)]
+        self._octs = octs
         self._sub_ar = [tuple(ar[o * self.h : (o + 1) * self.h] for o in oct_) for oct_ in octs]
         self._sub_offset = torch.tensor(
             [[(o * self.h + (self.h - 1) / 2) * v for o in oct_] for oct_ in octs],
@@ -306,8 +307,8 @@ class ExactCarver:
 
         Blocks of even edge k >= 4 are cut into 8 sub-blocks of edge h = k / 2 when they
         straddle the frustum's boundary: sub-blocks entirely inside skip the per-voxel
-        tests, sub-blocks entirely outside are skipped. Counts are kept per sub-block type
-        t (its octant in the block): (n_sub, h^3, n_blocks).
+        tests, sub-blocks entirely outside are skipped. Counts are (k, k, k, n_blocks) (an
+        octant is a strided view); ``seen`` is per octant.
         """
         from sonar_mast3r.acoustic._progress import batches
 
@@ -315,16 +316,25 @@ class ExactCarver:
         h, n_sub = self.h, self.n_sub
         nblocks = int(np.prod(self.nb))
         # obs = (frames whose frustum may touch the sub-block) - (of those, frames that
-        # missed the voxel); per-batch uint8 partial counts
+        # missed the voxel); uint8 partial counts over < 256 frames, flushed to int32
         seen = torch.zeros((n_sub, nblocks), dtype=torch.int32, device=dev)
-        missed = torch.zeros((n_sub, h**3, nblocks), dtype=torch.int32, device=dev)
-        occ = torch.zeros((n_sub, h**3, nblocks), dtype=torch.int32, device=dev)
-        missed8 = torch.zeros((n_sub, h**3, nblocks), dtype=torch.uint8, device=dev)
-        occ8 = torch.zeros((n_sub, h**3, nblocks), dtype=torch.uint8, device=dev)
+        k = self.k
+        missed = torch.zeros((k, k, k, nblocks), dtype=torch.int32, device=dev)
+        occ = torch.zeros((k, k, k, nblocks), dtype=torch.int32, device=dev)
+        missed8 = torch.zeros((k, k, k, nblocks), dtype=torch.uint8, device=dev)
+        occ8 = torch.zeros((k, k, k, nblocks), dtype=torch.uint8, device=dev)
         # uint8 batch counts (< 256 frames) and float32-exact table indices (< 2^24)
         batch = max(1, min(self.config.batch_frames, 255, ((1 << 24) - 2) // (self.R * self.Nc)))
         per_chunk = max(1, CHUNK_VOXELS // h**3)
+        pending = 0  # frames counted in the uint8 arrays since they were last flushed
         for sl in batches(len(images), batch, progress, "exact carving"):
+            if pending + (sl.stop - sl.start) > 255:  # flush before a uint8 count can overflow
+                missed += missed8
+                occ += occ8
+                missed8.zero_()
+                occ8.zero_()
+                pending = 0
+            pending += sl.stop - sl.start
             table = self.lookup_images(images[sl])  # flat, one trailing False (the guard)
             T = torch.as_tensor(poses[sl], device=dev)
             Rw, tw = T[:, :3, :3], T[:, :3, 3]
@@ -347,12 +357,17 @@ class ExactCarver:
                 cls = cls.clone()
                 cls[part] = torch.where(fp, 2, torch.where(kp, 1, 0)).to(torch.uint8)
             seen.index_add_(1, blk, (cls > 0).T.to(torch.int32))
-            missed8.zero_()
-            occ8.zero_()
             fbase = (fr * self.Nc).to(torch.float32)
             row_stride = float((sl.stop - sl.start) * self.Nc)
-            for t in range(n_sub):
+            for t, (i, j, q) in enumerate(self._octs):
                 offs = self._sub_ar[t]
+                # the octant's voxels of every block: a strided (h, h, h, n_blocks) view
+                oct_ = (
+                    slice(i * h, (i + 1) * h),
+                    slice(j * h, (j + 1) * h),
+                    slice(q * h, (q + 1) * h),
+                )
+                missed_t, occ_t = missed8[oct_], occ8[oct_]
                 for kind in (1, 2):
                     sel = (cls[:, t] == kind).nonzero(as_tuple=True)[0]
                     for c0 in range(0, sel.numel(), per_chunk):
@@ -361,11 +376,13 @@ class ExactCarver:
                             s0[ix], ax[ix], fbase[ix], table, row_stride, offs, tests=kind == 1
                         )
                         if outside is not None:
-                            missed8[t].index_add_(1, blk[ix], outside)
-                        occ8[t].index_add_(1, blk[ix], hit)
-            missed += missed8  # per-batch uint8 counts (a batch has < 256 frames)
-            occ += occ8
-        obs = seen[:, None, :] - missed
+                            missed_t.index_add_(3, blk[ix], outside.view(h, h, h, -1))
+                        occ_t.index_add_(3, blk[ix], hit.view(h, h, h, -1))
+        missed += missed8
+        occ += occ8
+        m = k // h
+        seen = seen.view(m, 1, m, 1, m, 1, nblocks).expand(m, h, m, h, m, h, nblocks)
+        obs = seen.reshape(k, k, k, nblocks) - missed
         return self._unblock(obs), self._unblock(occ)
 
     def _chunk(self, s0c, axc, fbase, table, row_stride: float, offs, tests: bool = True):
@@ -417,12 +434,11 @@ class ExactCarver:
         return (outside.view(torch.uint8) if tests else None), hit.view(torch.uint8)
 
     def _unblock(self, counts: torch.Tensor) -> torch.Tensor:
-        """Blocked (n_sub, h^3, n_blocks) counts -> dense (X, Y, Z)."""
-        k, h = self.k, self.h
+        """Blocked (k, k, k, n_blocks) counts -> dense (X, Y, Z)."""
+        k = self.k
         nx, ny, nz = self.nb
-        m = k // h  # sub-blocks per block edge (1 or 2)
-        dense = counts.reshape(m, m, m, h, h, h, nx, ny, nz)
-        dense = dense.permute(6, 0, 3, 7, 1, 4, 8, 2, 5).reshape(nx * k, ny * k, nz * k)
+        dense = counts.reshape(k, k, k, nx, ny, nz).permute(3, 0, 4, 1, 5, 2)
+        dense = dense.reshape(nx * k, ny * k, nz * k)
         X, Y, Z = self.spec.shape
         return dense[:X, :Y, :Z].contiguous()
 
