@@ -155,6 +155,7 @@ class DepthRenderer:
         # cone pre-pass: a cone per tile of pixels proves a start sample for all its rays
         self._gap_padded = torch.as_tensor(padded_gap_table(grid.occupied).reshape(-1), device=dev)
         self._cone_axis, self._cone_chord, self._pixel_tile = tile_cones(rays, CONE_TILE)
+        self._work: tuple[torch.Tensor, ...] | None = None
 
     @torch.no_grad()
     def render(
@@ -345,13 +346,18 @@ class DepthRenderer:
         # (exact: integers below 2^24)
         strides = torch.tensor([[float((Y + 2) * (Z + 2)), float(Z + 2), 1.0]], device=dev)
         skip, occ = self._skip_stop, self._occ_padded
-        kk = k0.clone()
-        # per ray: the sample it stopped at, NaN for a miss (written when it leaves the batch)
-        k_hit = torch.empty(n, dtype=torch.float32, device=dev)
-        buf = torch.empty(3 * n, dtype=torch.float32, device=dev)
-        flat = torch.empty(n, dtype=torch.float32, device=dev)
-        sk = torch.empty_like(flat)
-        idx = torch.empty(n, dtype=torch.int32, device=dev)
+        kk = k0  # advanced in place
+        # work buffers, kept for the next image (fresh ones would fault in every page)
+        if self._work is None or self._work[0].numel() != n:
+            f32 = torch.float32
+            self._work = (
+                torch.empty(n, dtype=f32, device=dev),  # per ray: its final sample, NaN = miss
+                torch.empty(3 * n, dtype=f32, device=dev),
+                torch.empty(n, dtype=f32, device=dev),
+                torch.empty(n, dtype=f32, device=dev),
+                torch.empty(n, dtype=torch.int32, device=dev),
+            )
+        k_hit, buf, flat, sk, idx = self._work
         active = None
         while True:
             m = kk.shape[0]
