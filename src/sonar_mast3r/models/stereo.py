@@ -504,6 +504,8 @@ class StereoFeatures:
     """(B, H, W, d) unit descriptors."""
     w_tex: torch.Tensor
     """(B, H, W) texture SNR weight in [0, 1)."""
+    Q: torch.Tensor
+    """(B, H, W) descriptor confidence ``q_max * w_tex`` (per image, so computed once)."""
 
 
 def scale_intrinsics(K: torch.Tensor, sx: float, sy: float) -> torch.Tensor:
@@ -523,14 +525,28 @@ def _upsample(x: torch.Tensor, H: int, W: int) -> torch.Tensor:
     return F.interpolate(x, size=(H, W), mode="bilinear", align_corners=False)
 
 
-def _filled_depth(geo: PairGeometry, fallback: float) -> torch.Tensor:
+def _lower_median(x: torch.Tensor) -> torch.Tensor:
+    """``torch.median`` of a non-empty 1-D tensor (the lower middle value for even sizes)."""
+    if x.device.type != "cpu":
+        return x.median()
+    # A selection (np.partition) instead of torch's CPU median: same value, ~3x cheaper.
+    xn = x.numpy()
+    k = (xn.size - 1) // 2
+    return torch.from_numpy(np.partition(xn, k)[k : k + 1]).reshape(())
+
+
+def _filled_depth(
+    geo: PairGeometry, fallback: float, out: torch.Tensor | None = None
+) -> torch.Tensor:
     """Ray depth (B, h, w) with invalid pixels set to the image's median valid depth, so that
-    upsampling does not blend valid depths with the arbitrary fallback."""
-    out = []
-    for d, v in zip(geo.depth, geo.valid, strict=True):
-        fill = d[v].median() if bool(v.any()) else d.new_tensor(fallback)
-        out.append(torch.where(v, d, fill))
-    return torch.stack(out)
+    upsampling does not blend valid depths with the arbitrary fallback (into ``out`` if
+    given)."""
+    if out is None:
+        out = torch.empty_like(geo.depth)
+    for d, v, o in zip(geo.depth, geo.valid, out, strict=True):
+        fill = _lower_median(d[v]) if bool(v.any()) else d.new_tensor(fallback)
+        torch.where(v, d, fill, out=o)
+    return out
 
 
 class StereoModel(PointmapModel):
@@ -604,6 +620,7 @@ class StereoModel(PointmapModel):
             flow_images=flow_images,
             D=torch.from_numpy(D).to(self.device),
             w_tex=torch.from_numpy(w_tex).to(self.device),
+            Q=torch.from_numpy(cfg.q_max * w_tex).to(self.device),
         )
         return EncodedImage(image=img, features=feats)
 
@@ -652,57 +669,65 @@ class StereoModel(PointmapModel):
         T_ij, K = self._check_pose(T_ij, K, B)
         cfg = self.config
         dev = self.device
-        h, w = self._flow_size(H, W)
-
         moving = (T_ij[:, :3, 3].norm(dim=-1) >= cfg.min_baseline).tolist()
-        depth_i = torch.full((B, H, W), cfg.fallback_depth, device=dev)
-        depth_j = torch.full((B, H, W), cfg.fallback_depth, device=dev)
-        w_i = torch.zeros(B, H, W, device=dev)
-        w_j = torch.zeros(B, H, W, device=dev)
         idx = [b for b in range(B) if moving[b]]
-        if idx:
-            sel = torch.tensor(idx, device=dev)
-            T_sel = T_ij[sel]
-            T_inv = torch.linalg.inv(T_sel)
-            K_small = scale_intrinsics(K[sel], w / W, h / H)
-            K_np, T_np, Ti_np = (x.cpu().numpy() for x in (K_small, T_sel, T_inv))
-            fi_imgs = [fi.flow_images[b] for b in idx]
-            fj_imgs = [fj.flow_images[b] for b in idx]
-            fwd = self._flows(fi_imgs, fj_imgs, T_np, K_np)
-            bwd = self._flows(fj_imgs, fi_imgs, Ti_np, K_np)
-            gi = flow_pointmap(fwd, bwd, K_small, T_sel, cfg, w / W)
-            gj = flow_pointmap(bwd, fwd, K_small, T_inv, cfg, w / W)
-            up = _upsample(
-                torch.stack(
-                    (
-                        _filled_depth(gi, cfg.fallback_depth),
-                        _filled_depth(gj, cfg.fallback_depth),
-                        gi.w,
-                        gj.w,
-                    ),
-                    1,
-                ),
-                H,
-                W,
-            )
-            depth_i[sel], depth_j[sel], w_i[sel], w_j[sel] = up.unbind(1)
+        if len(idx) == B:
+            maps = self._pair_maps(fi.flow_images, fj.flow_images, T_ij, K, H, W)
+        else:
+            # Zero baseline (e.g. a frame paired with itself): fallback depth, weight 0.
+            maps = torch.zeros(B, 4, H, W, device=dev)
+            maps[:, :2] = cfg.fallback_depth
+            if idx:
+                sel = torch.tensor(idx, device=dev)
+                a = [fi.flow_images[b] for b in idx]
+                b = [fj.flow_images[b] for b in idx]
+                maps[sel] = self._pair_maps(a, b, T_ij[sel], K[sel], H, W)
+        depth_i, depth_j, w_i, w_j = maps.unbind(1)
         rays = self._rays(K, H, W)  # (B, H, W, 3)
         X_ii = rays * depth_i.unsqueeze(-1)
         # Points of image j, triangulated in frame j, expressed in frame i: R X_jj + t.
         R = T_ij[:, :3, :3].to(torch.float32)
         t = T_ij[:, :3, 3].to(torch.float32)
         X_jj = (rays * depth_j.unsqueeze(-1)).view(B, H * W, 3)
-        X_ji = torch.baddbmm(t.unsqueeze(1), X_jj, R.transpose(1, 2)).view(B, H, W, 3)
+        # bmm then add: the same values as baddbmm(t, X_jj, R^T), cheaper for k = 3.
+        X_ji = torch.bmm(X_jj, R.transpose(1, 2)).add_(t.unsqueeze(1)).view(B, H, W, 3)
         return PairPrediction(
             X_ii=X_ii,
             X_ji=X_ji,
-            C_i=1.0 + cfg.c_gain * w_i * fi.w_tex,
-            C_j=1.0 + cfg.c_gain * w_j * fj.w_tex,
+            C_i=(w_i * cfg.c_gain).mul_(fi.w_tex).add_(1.0),
+            C_j=(w_j * cfg.c_gain).mul_(fj.w_tex).add_(1.0),
             D_i=fi.D,
             D_j=fj.D,
-            Q_i=cfg.q_max * fi.w_tex,
-            Q_j=cfg.q_max * fj.w_tex,
+            Q_i=fi.Q,
+            Q_j=fj.Q,
         )
+
+    def _pair_maps(
+        self,
+        a: list[np.ndarray],
+        b: list[np.ndarray],
+        T_ij: torch.Tensor,
+        K: torch.Tensor,
+        H: int,
+        W: int,
+    ) -> torch.Tensor:
+        """Depths and weights of moving pairs from their flow images ``a``, ``b`` (B lists),
+        upsampled to (H, W): (B, 4, H, W) as ``depth_i, depth_j, w_i, w_j``."""
+        cfg = self.config
+        h, w = a[0].shape
+        T_inv = torch.linalg.inv(T_ij)
+        K_small = scale_intrinsics(K, w / W, h / H)
+        K_np, T_np, Ti_np = (x.cpu().numpy() for x in (K_small, T_ij, T_inv))
+        fwd = self._flows(a, b, T_np, K_np)
+        bwd = self._flows(b, a, Ti_np, K_np)
+        gi = flow_pointmap(fwd, bwd, K_small, T_ij, cfg, w / W)
+        gj = flow_pointmap(bwd, fwd, K_small, T_inv, cfg, w / W)
+        small = torch.empty(len(a), 4, h, w, dtype=gi.depth.dtype, device=self.device)
+        _filled_depth(gi, cfg.fallback_depth, out=small[:, 0])
+        _filled_depth(gj, cfg.fallback_depth, out=small[:, 1])
+        small[:, 2] = gi.w
+        small[:, 3] = gj.w
+        return _upsample(small, H, W)
 
     def _check_pose(
         self, T_ij: torch.Tensor | None, K: torch.Tensor | None, B: int
