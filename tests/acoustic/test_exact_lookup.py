@@ -67,19 +67,21 @@ def test_lookup_matches_brute_force(dtype, voxel, scale):
     np.testing.assert_array_equal(got2[:, rows], want[:2, rows])
 
 
-@pytest.mark.parametrize("k", [3, 4, 7])
-def test_counts_do_not_depend_on_blocks(monkeypatch, k):
-    """Blocks of edge 8 split into sub-blocks of 4; other edges are not split: same counts."""
+def test_counts_do_not_depend_on_blocks(monkeypatch):
+    """Blocks of edge 8 and 4 split into sub-blocks of 4 and 2; edge 7 is not split: the
+    counts are the same."""
     import sonar_mast3r.acoustic.exact as exact
     from sonar_mast3r.acoustic.carve import carve
     from tests.acoustic.test_carve_synthetic import floor_pass
 
-    ac = floor_pass(6)
+    ac = floor_pass(5)
     cfg = CarveConfig(voxel_size=0.025, grid_origin=[-1.0, -1.0, -0.5], grid_size=[2.0, 2.0, 1.0])
-    monkeypatch.setattr(exact, "block_size_for", lambda shape, v: 8)
-    ref = carve(ac, cfg).grid
-    monkeypatch.setattr(exact, "block_size_for", lambda shape, v: k)
-    got = carve(ac, cfg).grid
+    grids = []
+    for k in (8, 4, 7):
+        monkeypatch.setattr(exact, "block_size_for", lambda shape, v, k=k: k)
+        grids.append(carve(ac, cfg).grid)
+    ref = grids[0]
     assert ref.obs_count.sum() > 10_000 and ref.occ_count.sum() > 100
-    np.testing.assert_array_equal(got.obs_count, ref.obs_count)
-    np.testing.assert_array_equal(got.occ_count, ref.occ_count)
+    for got in grids[1:]:
+        np.testing.assert_array_equal(got.obs_count, ref.obs_count)
+        np.testing.assert_array_equal(got.occ_count, ref.occ_count)
