@@ -287,18 +287,25 @@ def _bview(x: torch.Tensor) -> torch.Tensor:
 
 def _ray_planes(K: torch.Tensor, u: torch.Tensor, v: torch.Tensor) -> Planes:
     """Unit rays through pixels ``(u, v)`` (broadcastable to (B, H, W)) of pinhole ``K``."""
-    x = (u - _bview(K[:, 0, 2])) / _bview(K[:, 0, 0])
-    y = (v - _bview(K[:, 1, 2])) / _bview(K[:, 1, 1])
-    inv = torch.rsqrt(x * x + y * y + 1.0)
-    return x * inv, y * inv, inv.expand_as(x * y)
+    x = (u - _bview(K[:, 0, 2])).div_(_bview(K[:, 0, 0]))
+    y = (v - _bview(K[:, 1, 2])).div_(_bview(K[:, 1, 1]))
+    inv = torch.add(x * x, y * y).add_(1.0).rsqrt_()  # (B, H, W): u, v broadcast
+    # In place where x (y) already has the full shape (u, v per pixel, e.g. matched pixels).
+    x = x.mul_(inv) if x.shape == inv.shape else x * inv
+    y = y.mul_(inv) if y.shape == inv.shape else y * inv
+    return x, y, inv
 
 
 def _rotate(R: torch.Tensor, p: Planes) -> Planes:
     """(B, 3, 3) rotation applied to planes."""
-    return tuple(  # type: ignore[return-value]
-        _bview(R[:, i, 0]) * p[0] + _bview(R[:, i, 1]) * p[1] + _bview(R[:, i, 2]) * p[2]
-        for i in range(3)
-    )
+    tmp = torch.empty_like(p[0])
+    out = []
+    for i in range(3):
+        o = p[0] * _bview(R[:, i, 0])
+        o += torch.mul(p[1], _bview(R[:, i, 1]), out=tmp)
+        o += torch.mul(p[2], _bview(R[:, i, 2]), out=tmp)
+        out.append(o)
+    return tuple(out)  # type: ignore[return-value]
 
 
 def _grid(B: int, H: int, W: int, like: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -321,7 +328,13 @@ def sample_flow(flow: torch.Tensor, u: torch.Tensor, v: torch.Tensor) -> torch.T
     Outside the image the border value is returned; callers mask those pixels.
     """
     _, H, W, _ = flow.shape
-    grid = torch.stack(((u + 0.5) * (2.0 / W) - 1.0, (v + 0.5) * (2.0 / H) - 1.0), -1)
+    # Normalized coordinates written into one (B, H, W, 2) grid (no interleaving stack).
+    grid = torch.empty(
+        (*torch.broadcast_shapes(u.shape, v.shape), 2), dtype=u.dtype, device=u.device
+    )
+    torch.add(u, 0.5, out=grid[..., 0])
+    torch.add(v, 0.5, out=grid[..., 1])
+    grid.mul_(grid.new_tensor((2.0 / W, 2.0 / H))).sub_(1.0)
     out = F.grid_sample(  # align_corners=False <=> integer coordinates are pixel centres
         flow.permute(0, 3, 1, 2),
         grid,
@@ -332,17 +345,30 @@ def sample_flow(flow: torch.Tensor, u: torch.Tensor, v: torch.Tensor) -> torch.T
     return out.permute(0, 2, 3, 1)
 
 
+def _dot(a: Planes, b: Planes, tmp: torch.Tensor | None = None) -> torch.Tensor:
+    """``a . b`` summed in x, y, z order (broadcast planes)."""
+    o = a[0] * b[0]
+    if tmp is None or tmp.shape != o.shape:
+        tmp = torch.empty_like(o)
+    o += torch.mul(a[1], b[1], out=tmp)
+    o += torch.mul(a[2], b[2], out=tmp)
+    return o
+
+
 def _midpoint(d_a: Planes, d_b: Planes, t: Planes) -> tuple[torch.Tensor, ...]:
-    b = d_a[0] * d_b[0] + d_a[1] * d_b[1] + d_a[2] * d_b[2]
-    d = d_a[0] * t[0] + d_a[1] * t[1] + d_a[2] * t[2]
-    e = d_b[0] * t[0] + d_b[1] * t[1] + d_b[2] * t[2]
+    b = _dot(d_a, d_b)
+    tmp = torch.empty_like(b)
+    d = _dot(d_a, t, tmp)
+    e = _dot(d_b, t, tmp)
     # |d_a x d_b|^2 = 1 - b^2 without the cancellation of 1 - b^2 at small angles.
-    cx = d_a[1] * d_b[2] - d_a[2] * d_b[1]
-    cy = d_a[2] * d_b[0] - d_a[0] * d_b[2]
-    cz = d_a[0] * d_b[1] - d_a[1] * d_b[0]
-    den = cx * cx + cy * cy + cz * cz
-    s_a = (d - b * e) / den
-    s_b = b * s_a - e
+    den = None
+    for i, j in ((1, 2), (2, 0), (0, 1)):
+        c = d_a[i] * d_b[j]
+        c -= torch.mul(d_a[j], d_b[i], out=tmp)
+        c.mul_(c)
+        den = c if den is None else den.add_(c)
+    s_a = d.sub_(torch.mul(b, e, out=tmp)).div_(den)
+    s_b = (b * s_a).sub_(e)
     return s_a, s_b, b, den
 
 
@@ -391,6 +417,7 @@ def flow_pointmap(
     T_ab: torch.Tensor,
     cfg: StereoConfig,
     pixel_scale: float = 1.0,
+    rays_a: Planes | None = None,
 ) -> PairGeometry:
     """Triangulate image a's pixels from dense flow and the known relative pose.
 
@@ -415,6 +442,8 @@ def flow_pointmap(
         cfg: thresholds (pixel errors in full-resolution pixels).
         pixel_scale: size of the flow image relative to the full-resolution image; pixel
             errors are divided by it so the thresholds keep their full-resolution meaning.
+        rays_a: the unit pixel rays of image a as (x, y, z) planes (``_ray_planes`` of the
+            pixel grid), when the caller has them; computed otherwise.
     """
     B, H, W, _ = flow_ab.shape
     dt = flow_ab.dtype
@@ -422,47 +451,54 @@ def flow_pointmap(
     R = T_ab[:, :3, :3].to(dt)
     t = tuple(_bview(T_ab[:, k, 3].to(dt)) for k in range(3))
     u, v = _grid(B, H, W, flow_ab)
-    qu = u + flow_ab[..., 0]
-    qv = v + flow_ab[..., 1]
+    # Channel planes (contiguous when the flow is stored planar, see StereoModel._flows).
+    fu, fv = flow_ab[..., 0], flow_ab[..., 1]
+    qu = u + fu
+    qv = v + fv
     back = sample_flow(flow_ba, qu, qv)
-    fb = torch.sqrt((flow_ab[..., 0] + back[..., 0]) ** 2 + (flow_ab[..., 1] + back[..., 1]) ** 2)
-    inside = (qu >= 0) & (qu <= W - 1) & (qv >= 0) & (qv <= H - 1)
+    fb = (fu + back[..., 0]).pow_(2).add_((fv + back[..., 1]).pow_(2)).sqrt_()
+    inside = qu >= 0
+    inside &= qu <= W - 1
+    inside &= qv >= 0
+    inside &= qv <= H - 1
 
-    d_a = _ray_planes(K, u, v)
+    d_a = _ray_planes(K, u, v) if rays_a is None else rays_a
     d_b = _rotate(R, _ray_planes(K, qu, qv))
     s_a, s_b, cos_par, sin2 = _midpoint(d_a, d_b, t)
-    par = torch.atan2(torch.sqrt(sin2), cos_par)
-    valid = (
-        inside
-        & (par > 1e-4)
-        & torch.isfinite(s_a)
-        & (s_a > cfg.min_depth)
-        & (s_a < cfg.max_depth)
-        & (s_b > cfg.min_depth)
-        & (s_b < cfg.max_depth)
-    )
-    depth = torch.where(valid, s_a, torch.full_like(s_a, cfg.fallback_depth))
+    par = torch.atan2(sin2.sqrt_(), cos_par)
+    # The depth-range tests also reject non-finite s_a (NaN and +-inf fail them).
+    valid = inside
+    valid &= par > 1e-4
+    valid &= s_a > cfg.min_depth
+    valid &= s_a < cfg.max_depth
+    valid &= s_b > cfg.min_depth
+    valid &= s_b < cfg.max_depth
+    depth = torch.where(valid, s_a, cfg.fallback_depth)
 
     # Reprojection of the on-ray point into image b: a flow vector off the epipolar line
     # cannot be triangulated exactly and betrays a wrong match. X_b = R^T (X_a - t).
-    X = tuple(d_a[k] * depth - t[k] for k in range(3))
+    X = tuple((d_a[k] * depth).sub_(t[k]) for k in range(3))
     Xb = _rotate(R.transpose(1, 2), X)  # type: ignore[arg-type]
-    zb = Xb[2].clamp_min(1e-6)
-    du = _bview(K[:, 0, 0]) * Xb[0] / zb + _bview(K[:, 0, 2]) - qu
-    dv = _bview(K[:, 1, 1]) * Xb[1] / zb + _bview(K[:, 1, 2]) - qv
-    rep = torch.where(valid, torch.sqrt(du * du + dv * dv), torch.full_like(s_a, float("inf")))
-    fb = fb / pixel_scale
-    rep = rep / pixel_scale
+    zb = Xb[2].clamp_min_(1e-6)
+    du = Xb[0].mul_(_bview(K[:, 0, 0])).div_(zb).add_(_bview(K[:, 0, 2])).sub_(qu)
+    dv = Xb[1].mul_(_bview(K[:, 1, 1])).div_(zb).add_(_bview(K[:, 1, 2])).sub_(qv)
+    rep = torch.where(valid, du.mul_(du).add_(dv.mul_(dv)).sqrt_(), float("inf"))
+    fb = fb.div_(pixel_scale)
+    rep = rep.div_(pixel_scale)
     # Expected relative depth error: flow error over the parallax in full-resolution pixels.
     f_full = _bview(K[:, 0, 0]) / pixel_scale
-    e_flow = torch.sqrt(cfg.flow_sigma**2 + 0.25 * fb * fb + rep * rep)
-    rel_err = e_flow / (f_full * par).clamp_min(1e-9)
+    e_flow = (fb * 0.25).mul_(fb).add_(cfg.flow_sigma**2).add_(rep * rep).sqrt_()
+    rel_err = e_flow.div_((par * f_full).clamp_min_(1e-9))
     w = (
-        torch.exp(-((fb / cfg.sigma_fb) ** 2))
-        * torch.exp(-((rep / cfg.sigma_reproj) ** 2))
-        / (1.0 + (rel_err / cfg.rel_depth_ref) ** 2)
+        (fb / cfg.sigma_fb)
+        .pow_(2)
+        .neg_()
+        .exp_()
+        .mul_((rep / cfg.sigma_reproj).pow_(2).neg_().exp_())
+        .div_(rel_err.div_(cfg.rel_depth_ref).pow_(2).add_(1.0))
     )
-    w = torch.where(valid & torch.isfinite(w), w, torch.zeros_like(w))
+    # w lies in [0, 1] or is NaN, so ``w >= 0`` is its finiteness test.
+    w = torch.where(valid & (w >= 0), w, 0.0)
     return PairGeometry(depth=depth, w=w, fb_error=fb, reproj_error=rep, parallax=par, valid=valid)
 
 
@@ -479,18 +515,37 @@ def plane_homography(K: np.ndarray, T_ab: np.ndarray, depth: float | None) -> np
     return K @ M @ np.linalg.inv(K)
 
 
-def compose_homography_flow(flow: np.ndarray, Hm: np.ndarray) -> np.ndarray:
-    """Flow (h, w, 2) from a to ``b(Hm x)`` -> flow from a to b: ``q = Hm (p + flow(p))``."""
+def compose_homography_flow(
+    flow: np.ndarray, Hm: np.ndarray, out: np.ndarray | None = None
+) -> np.ndarray:
+    """Flow (h, w, 2) from a to ``b(Hm x)`` -> flow from a to b: ``q = Hm (p + flow(p))``.
+
+    Computed in float64; written into ``out`` ((h, w, 2), any strides, e.g. a view of planar
+    storage) when given, else into a new array of ``flow``'s dtype.
+    """
     h, w = flow.shape[:2]
-    u = np.arange(w, dtype=np.float64)[None, :] + flow[..., 0]
-    v = np.arange(h, dtype=np.float64)[:, None] + flow[..., 1]
-    den = Hm[2, 0] * u + Hm[2, 1] * v + Hm[2, 2]
-    den = np.where(np.abs(den) < 1e-9, 1e-9, den)
-    qu = (Hm[0, 0] * u + Hm[0, 1] * v + Hm[0, 2]) / den
-    qv = (Hm[1, 0] * u + Hm[1, 1] * v + Hm[1, 2]) / den
-    out = np.empty_like(flow)
-    out[..., 0] = qu - np.arange(w)[None, :]
-    out[..., 1] = qv - np.arange(h)[:, None]
+    cu = np.arange(w, dtype=np.float64)[None, :]
+    cv = np.arange(h, dtype=np.float64)[:, None]
+    u = cu + flow[..., 0]
+    v = cv + flow[..., 1]
+    tmp = np.empty_like(u)
+
+    def affine(r: int) -> np.ndarray:  # Hm[r, 0] u + Hm[r, 1] v + Hm[r, 2]
+        x = np.multiply(Hm[r, 0], u)
+        x += np.multiply(Hm[r, 1], v, out=tmp)
+        x += Hm[r, 2]
+        return x
+
+    den = affine(2)
+    np.copyto(den, 1e-9, where=np.abs(den, out=tmp) < 1e-9)
+    if out is None:
+        out = np.empty_like(flow)
+    qu = affine(0)
+    qu /= den
+    qv = affine(1)
+    qv /= den
+    np.subtract(qu, cu, out=out[..., 0])
+    np.subtract(qv, cv, out=out[..., 1])
     return out
 
 
@@ -635,10 +690,12 @@ class StereoModel(PointmapModel):
         homography. ``T_ab`` (B, 4, 4) and ``K`` (B, 3, 3) are float64 numpy arrays.
         """
         dis = self._flow_engine()
-        out = []
+        h, w = a[0].shape
+        # Planar storage (B, 2, h, w), returned as a (B, h, w, 2) view: flow_pointmap and
+        # grid_sample then read contiguous u and v planes.
+        out = np.empty((len(a), 2, h, w), np.float32)
         for k, (ia, ib) in enumerate(zip(a, b, strict=True)):
             Hm = plane_homography(K[k], T_ab[k], self.config.flow_prior_depth)
-            h, w = ia.shape
             warped = cv2.warpPerspective(
                 ib,
                 Hm,
@@ -646,8 +703,8 @@ class StereoModel(PointmapModel):
                 flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
                 borderMode=cv2.BORDER_REPLICATE,
             )
-            out.append(compose_homography_flow(dis.calc(ia, warped, None), Hm))
-        return torch.from_numpy(np.stack(out)).to(self.device)
+            compose_homography_flow(dis.calc(ia, warped, None), Hm, out[k].transpose(1, 2, 0))
+        return torch.from_numpy(out).to(self.device).permute(0, 2, 3, 1)
 
     def predict_encoded(
         self,
@@ -720,8 +777,10 @@ class StereoModel(PointmapModel):
         K_np, T_np, Ti_np = (x.cpu().numpy() for x in (K_small, T_ij, T_inv))
         fwd = self._flows(a, b, T_np, K_np)
         bwd = self._flows(b, a, Ti_np, K_np)
-        gi = flow_pointmap(fwd, bwd, K_small, T_ij, cfg, w / W)
-        gj = flow_pointmap(bwd, fwd, K_small, T_inv, cfg, w / W)
+        K_f = K_small.to(fwd.dtype)
+        rays = _ray_planes(K_f, *_grid(len(a), h, w, K_f))  # shared by both directions
+        gi = flow_pointmap(fwd, bwd, K_small, T_ij, cfg, w / W, rays)
+        gj = flow_pointmap(bwd, fwd, K_small, T_inv, cfg, w / W, rays)
         small = torch.empty(len(a), 4, h, w, dtype=gi.depth.dtype, device=self.device)
         _filled_depth(gi, cfg.fallback_depth, out=small[:, 0])
         _filled_depth(gj, cfg.fallback_depth, out=small[:, 1])
