@@ -3,23 +3,27 @@ frame, looked up at its true range and azimuth (``docs/acoustic.md``).
 
 Per batch of frames:
 
-1. the stored images become polar (B, R, N) (nearest cartesian pixel of each bin centre), are
-   z-score thresholded (:mod:`sonar_mast3r.acoustic.preprocess`) and dilated to a voxel's
-   footprint: a pixel of the lookup image is a return when any return lies within
-   ``+-footprint * v / 2`` in range and ``+-footprint * v / (2 r)`` in azimuth, so the lookup
-   matches the voxel size whatever it is (row-wise cumulative sums, sliced per run of rows
-   sharing a width);
-2. the grid is cut into cubic blocks; a conservative test of each block's centre against the
-   frustum inflated by the block radius keeps the few blocks a frame can touch (blocks deep
-   inside the frustum skip the per-voxel tests of step 3);
-3. for every voxel of a kept block, its centre in the sonar frame ``s = R^T (c - t)`` is an
-   affine function of the voxel index (one broadcast add per axis); the centre is in the
+1. the stored images become polar (nearest cartesian pixel of each bin centre), are z-score
+   thresholded (:mod:`sonar_mast3r.acoustic.preprocess`, from one-pass row statistics) and
+   dilated to a voxel's footprint: a pixel of the lookup image is a return when any return
+   lies within ``+-footprint * v / 2`` in range and ``+-footprint * v / (2 r)`` in azimuth,
+   so the lookup matches the voxel size whatever it is. This runs host-side in numpy /
+   OpenCV over the whole batch (range-major layout, dilation by doubling spans per run of
+   rows sharing a width);
+2. the grid is cut into cubic blocks; a conservative test of each block's bounding ball
+   against the frustum keeps the few blocks a frame can touch; blocks entirely inside skip
+   the per-voxel tests of step 3, and straddling blocks of even edge >= 4 are split into 8
+   sub-blocks tested the same way;
+3. for every voxel of a kept (sub-)block, its centre in the sonar frame ``s = R^T (c - t)`` is
+   an affine function of the voxel index (one broadcast add per axis); the centre is in the
    frustum when ``r_min <= |s| < r_max``, ``|atan2(s_y, s_x)| <= fov / 2`` and
    ``|elevation| <= aperture / 2``; it then reads range bin ``floor(|s| / dr)`` and beam
    ``floor((azimuth + fov / 2) / dtheta)``;
-4. ``obs`` and ``occ`` are accumulated per block with ``index_add_``.
+4. ``occ`` and the voxels a kept sub-block's frame missed are accumulated per block with
+   ``index_add_``; ``obs`` = frames that kept the sub-block - missed.
 
-Everything is float32 torch on the configured device (poses and block centres in float64).
+Voxel arithmetic is float32 torch on the configured device (poses and block centres in
+float64).
 """
 
 from __future__ import annotations
@@ -441,22 +445,6 @@ class ExactCarver:
         dense = dense.reshape(nx * k, ny * k, nz * k)
         X, Y, Z = self.spec.shape
         return dense[:X, :Y, :Z].contiguous()
-
-
-def _dilate_rows(y: torch.Tensor, h: int) -> torch.Tensor:
-    """Sliding OR over rows ``[i - h, i + h]`` of a bool (B, R, C) tensor (zeros outside),
-    by doubling spans: O(log h) shifted ORs."""
-    if h <= 0:
-        return y
-    b, n, c = y.shape
-    w = 2 * h + 1
-    pad = torch.zeros((b, h, c), dtype=y.dtype, device=y.device)
-    m = torch.cat((pad, y, pad), 1)
-    span = 1
-    while span * 2 <= w:
-        m = m[:, :-span] | m[:, span:]
-        span *= 2
-    return m[:, :n] | m[:, w - span : w - span + n]
 
 
 def _require_uniform_tables(g: SonarGeometry) -> None:
