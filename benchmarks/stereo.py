@@ -8,6 +8,8 @@ of a known pose), timed as
   against a keyframe whose encoding is cached (target: >= 10 pairs/s on 2 CPU cores);
 * ``pair``: ``predict`` from two raw images (two encodes + flow + triangulation).
 
+Printed: median wall time, median CPU time and minimum CPU time per call.
+
 Accuracy (``--sim DIR``): simulates (once, cached in ``DIR``) ``--frames`` camera frames of
 the object-centric pass (approach to ``--objects``, default the rock: 0.8 m -> 0.3 m standoff
 with a +-15 deg orbit) at every turbidity preset A..H (same geometry), rectifies
@@ -65,8 +67,9 @@ def to_tensor(img: np.ndarray) -> torch.Tensor:
     return torch.from_numpy(np.ascontiguousarray(img)).permute(2, 0, 1)[None].float() / 127.5 - 1
 
 
-def timed(fn, runs: int, warmup: int) -> tuple[float, float]:
-    """Median wall-clock seconds and median process CPU seconds (all threads) of ``fn()``."""
+def timed(fn, runs: int, warmup: int) -> tuple[float, float, float]:
+    """Median wall-clock seconds, median and minimum process CPU seconds (all threads) of
+    ``fn()`` (the minimum is the steadier figure on a loaded machine)."""
     for _ in range(warmup):
         fn()
     wall, cpu = [], []
@@ -75,7 +78,7 @@ def timed(fn, runs: int, warmup: int) -> tuple[float, float]:
         fn()
         wall.append(time.perf_counter() - t0)
         cpu.append(time.process_time() - c0)
-    return statistics.median(wall), statistics.median(cpu)
+    return statistics.median(wall), statistics.median(cpu), min(cpu)
 
 
 def speed(cfg: StereoConfig, runs: int, warmup: int) -> dict:
@@ -92,7 +95,7 @@ def speed(cfg: StereoConfig, runs: int, warmup: int) -> dict:
         ("track", lambda: model.predict_encoded(kf, model.encode(b), T, Kt)),
         ("pair", lambda: model.predict(a, b, T, Kt)),
     ):
-        res[f"{key}_s"], res[f"{key}_cpu_s"] = timed(fn, runs, warmup)
+        res[f"{key}_s"], res[f"{key}_cpu_s"], res[f"{key}_cpu_min_s"] = timed(fn, runs, warmup)
     p = model.predict(a, b, T, Kt)
     depth = p.X_ii[0, :, :, 2].numpy()  # the plane is z = 0.6 in frame i
     conf = p.C_i[0].numpy() > 2
@@ -223,8 +226,8 @@ def main() -> None:
             f"flow scale {cfg.flow_scale}"
         )
         for key in ("encode", "predict_encoded", "track", "pair"):
-            wall, cpu = s[key + "_s"] * 1e3, s[key + "_cpu_s"] * 1e3
-            line = f"  {key:16s} {wall:7.1f} ms wall {cpu:7.1f} ms cpu"
+            wall, cpu, cmin = (s[key + k] * 1e3 for k in ("_s", "_cpu_s", "_cpu_min_s"))
+            line = f"  {key:16s} {wall:7.1f} ms wall {cpu:7.1f} ms cpu (min {cmin:6.1f})"
             if key in ("track", "pair"):
                 line += f"  = {s[key + '_pairs_per_s']:.1f} pairs/s"
             print(line)
