@@ -329,9 +329,9 @@ def sample_flow(flow: torch.Tensor, u: torch.Tensor, v: torch.Tensor) -> torch.T
     """
     _, H, W, _ = flow.shape
     # Normalized coordinates written into one (B, H, W, 2) grid (no interleaving stack).
-    grid = torch.empty(
-        (*torch.broadcast_shapes(u.shape, v.shape), 2), dtype=u.dtype, device=u.device
-    )
+    # (np.broadcast_shapes: torch.broadcast_shapes imports sympy on its first call, ~1 s.)
+    shape = np.broadcast_shapes(tuple(u.shape), tuple(v.shape))
+    grid = torch.empty((*shape, 2), dtype=u.dtype, device=u.device)
     torch.add(u, 0.5, out=grid[..., 0])
     torch.add(v, 0.5, out=grid[..., 1])
     grid.mul_(grid.new_tensor((2.0 / W, 2.0 / H))).sub_(1.0)
