@@ -127,3 +127,40 @@ def test_cli_errors_are_typed(on_disk, tmp_path) -> None:
     )
     assert r.exit_code != 0
     assert "checkpoint" in str(r.exception) + r.output
+
+
+def test_cli_falls_back_to_the_acoustic_model_when_optics_fail(on_disk, tmp_path, monkeypatch):
+    ds_path, grid_dir, cfg_path = on_disk
+    ds = load_dataset(ds_path)
+    blind = tmp_path / "blind.yaml"  # tau_i out of reach: the pipeline never initialises
+    blind.write_text(yaml.safe_dump({"inherit": str(cfg_path), "thresholds": {"tau_i": 1e9}}))
+    cfg = load_fusion_config(blind)
+    monkeypatch.setattr(run_cli, "build_backend", lambda *a, **k: _double_for(ds, cfg))
+    args = ["--acoustic", str(grid_dir), "--config", str(blind), "--device", "cpu"]
+    out = tmp_path / "run"
+    result = CliRunner().invoke(build_app(), ["run", str(ds_path), "--out", str(out), *args])
+    assert result.exit_code == 0, result.output
+    run = json.loads((out / "run.json").read_text())
+    assert run["fallback"]["source"] == "acoustic" and "0 points" in run["fallback"]["reason"]
+    assert run["totals"]["optical_points"] == 0 and run["totals"]["keyframes"] == 0
+    pts, cols = read_ply_points(out / "reconstruction.ply")
+    assert cols.shape == pts.shape and cols.dtype == np.uint8
+    grid = load_grid(grid_dir)
+    assert len(pts) > 100 and run["totals"]["points"] == len(pts)
+    # the points lie on the acoustic grid's occupied voxels
+    idx = np.floor((pts - grid.origin) / grid.voxel_size + 1e-6).astype(int)
+    idx = np.clip(idx, 0, np.array(grid.shape) - 1)
+    near = np.zeros(len(pts), bool)
+    for off in np.ndindex(3, 3, 3):  # a surface sample sits on a face: allow the neighbour
+        j = np.clip(idx + np.array(off) - 1, 0, np.array(grid.shape) - 1)
+        near |= grid.occupied[j[:, 0], j[:, 1], j[:, 2]]
+    assert near.all()
+    # fallback off: the empty optical map is written as it is
+    off = tmp_path / "off.yaml"
+    off.write_text(yaml.safe_dump({"inherit": str(blind), "fallback": {"mode": "none"}}))
+    out2 = tmp_path / "run2"
+    args2 = ["--acoustic", str(grid_dir), "--config", str(off), "--device", "cpu"]
+    result = CliRunner().invoke(build_app(), ["run", str(ds_path), "--out", str(out2), *args2])
+    assert result.exit_code == 0, result.output
+    assert json.loads((out2 / "run.json").read_text())["fallback"] is None
+    assert len(read_ply_points(out2 / "reconstruction.ply")[0]) == 0

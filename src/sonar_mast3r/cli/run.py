@@ -110,10 +110,33 @@ def execute(
         "realtime": realtime,
         "speed": speed,
     }
-    paths = write_outputs(out, pipe, extra=extra, wall_s=wall)
+    paths = write_outputs(
+        out, pipe, extra=extra, wall_s=wall, fallback=acoustic_fallback(pipe, grid, ds, cfg)
+    )
     if observer is not None:
         observer.close()
     return json.loads(paths["run.json"].read_text())
+
+
+def acoustic_fallback(pipe, grid, ds, cfg):
+    """``(points, colours, reason)`` of the acoustic model when the optical map is (nearly)
+    empty and ``cfg.fallback.mode == "acoustic"``, else None (paper: optics fail > 12 NTU)."""
+    import numpy as np
+
+    fb = cfg.fallback
+    if fb.mode != "acoustic":
+        return None
+    n = len(pipe.point_cloud()[0])
+    if n >= fb.min_points or grid is None or not grid.occupied.any():
+        return None
+    from sonar_mast3r.eval.baselines import AcousticOnlyConfig, grid_surface_points, project_colors
+
+    pts = grid_surface_points(grid, fb.surface_spacing)
+    ac = AcousticOnlyConfig(surface_spacing=fb.surface_spacing)
+    cols, _ = project_colors(pts, ds.optical, ac, occluder_radius=grid.voxel_size)
+    modes = pipe.summary()["modes"]
+    reason = f"optical map has {n} points (< {fb.min_points}); frame modes {modes}"
+    return pts.astype(np.float32), cols, reason
 
 
 def run(

@@ -362,7 +362,11 @@ def evaluate_run(
         grid=run.grid,
     )
     res.dataset = dataset_info(dataset)
-    res.run = {"dir": str(run.root), "frame_modes": run.frame_modes}
+    res.run = {
+        "dir": str(run.root),
+        "frame_modes": run.frame_modes,
+        "fallback": info.get("fallback"),
+    }
     for key in ("backend", "frames_per_second", "fps", "n_keyframes", "totals"):
         if key in info:
             res.run[key] = info[key]

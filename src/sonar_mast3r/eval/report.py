@@ -291,6 +291,9 @@ def write_report(
     modes = res.run.get("frame_modes")
     if modes:
         parts.append("Frames per mode: " + ", ".join(f"{k} {v}" for k, v in modes.items()) + ".\n")
+    fb = res.run.get("fallback")
+    if fb:
+        parts.append(f"The optics failed: the map is the {fb['source']} model ({fb['reason']}).\n")
     parts.append("## Reconstruction\n")
     parts.append("![reconstruction views](recon_views.png)\n")
     parts.append(summary_markdown(res))

@@ -148,6 +148,18 @@ class KeyframeConfig(_Cfg):
     color_correction: Literal["equalize", "clahe", "none"] = "equalize"
 
 
+class FallbackConfig(_Cfg):
+    """The acoustic fallback (paper: the acoustic model when the optics fail, > 12 NTU)."""
+
+    mode: Literal["acoustic", "none"] = Field(
+        "acoustic",
+        description="'acoustic': when the optical map has fewer than min_points points, "
+        "reconstruction.ply is the acoustic grid's surface coloured from the camera frames",
+    )
+    min_points: int = Field(100, ge=0, description="optical map points below which it applies")
+    surface_spacing: float = Field(0.01, gt=0, description="metres between acoustic points")
+
+
 class FusionConfig(_Cfg):
     """Everything the pipeline needs; ``setup()`` builds a :class:`Pipeline`."""
 
@@ -157,6 +169,7 @@ class FusionConfig(_Cfg):
     graph: GraphConfig = Field(default_factory=GraphConfig)
     keyframes: KeyframeConfig = Field(default_factory=KeyframeConfig)
     rectify: RectifyConfig = Field(default_factory=RectifyConfig)
+    fallback: FallbackConfig = Field(default_factory=FallbackConfig)
     seed: int = 0
 
     def setup(

@@ -144,11 +144,19 @@ def write_outputs(
     *,
     extra: dict[str, Any] | None = None,
     wall_s: float | None = None,
+    fallback: tuple[np.ndarray, np.ndarray, str] | None = None,
 ) -> dict[str, Path]:
-    """Write the five run files into ``out``; returns their paths."""
+    """Write the five run files into ``out``; returns their paths.
+
+    ``fallback = (points, colours, reason)`` replaces the optical map in ``reconstruction.ply``
+    (the acoustic model when the optics failed); ``run.json`` then says so under ``fallback``.
+    """
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     pts, cols, _ = pipe.point_cloud()
+    n_optical = len(pts)
+    if fallback is not None:
+        pts, cols = fallback[0], fallback[1]
     write_bytes(out / "reconstruction.ply", ply_bytes(pts, cols))
     arr = keyframe_arrays(pipe)
     write_npz(out / "keyframes.npz", **arr)
@@ -177,10 +185,12 @@ def write_outputs(
         "totals": {
             **summary,
             "points": len(pts),
+            "optical_points": n_optical,
             "mean_ms_per_stage": {k: v / max(len(processed), 1) for k, v in stage_ms.items()},
         },
         "frames_per_second": (len(processed) / (ms_total / 1e3)) if ms_total > 0 else None,
         "wall_seconds": wall_s,
+        "fallback": None if fallback is None else {"source": "acoustic", "reason": fallback[2]},
         **(extra or {}),
     }
     write_json(out / "run.json", run)
