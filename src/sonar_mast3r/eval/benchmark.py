@@ -9,6 +9,7 @@ each scored by :func:`sonar_mast3r.eval.evaluate.evaluate_run` against the share
 
 from __future__ import annotations
 
+import copy
 import time
 import traceback
 from dataclasses import asdict, dataclass
@@ -167,6 +168,8 @@ def run_turbidity_benchmark(cfg: BenchmarkConfig, out: str | Path) -> list[Row]:
         out, cfg.backend, default_fusion_preset(cfg.backend), cam.width, cam.height
     )
     rows: list[Row] = []
+    acoustic_res: EvalResult | None = None
+    acoustic_first = ""
     for p in cfg.presets:
         ds = datasets[p]
         ntu = float(ds.metadata.get("ntu", PRESET_NTU[p]))
@@ -189,7 +192,12 @@ def run_turbidity_benchmark(cfg: BenchmarkConfig, out: str | Path) -> list[Row]:
                     res = evaluate_run(load_run(run_dir), ds, prepared=prepared)
                 elif method == "acoustic-only":
                     acoustic_only(grid, ds.optical, run_dir)
-                    res = evaluate_run(load_run(run_dir), ds, prepared=prepared)
+                    if acoustic_res is None:
+                        acoustic_res = evaluate_run(load_run(run_dir), ds, prepared=prepared)
+                        acoustic_first = p
+                    else:  # same grid, same GT: only the colours differ, not one metric
+                        note = f"scored once, at {acoustic_first}: the sonar does not see turbidity"
+                    res = copy.deepcopy(acoustic_res)
                 else:
                     model = make_backend(cfg.backend, cfg.checkpoint, device)
                     info = optical_only(
