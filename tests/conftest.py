@@ -31,6 +31,18 @@ def shared_dir() -> Path:
     return SHARED
 
 
+@pytest.fixture(scope="module")
+def one_thread():
+    """Run a module on one torch thread: the test tensors are small, and on a busy 2-core host
+    intra-op threads mostly wait on each other."""
+    import torch
+
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
 @pytest.fixture(scope="session")
 def oasis_tank(shared_dir: Path) -> Path:
     """The real OASIS tank recording."""

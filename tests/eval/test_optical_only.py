@@ -6,7 +6,6 @@ import json
 
 import numpy as np
 import pytest
-import torch
 
 from sonar_mast3r.eval.optical_only import OpticalOnlyConfig, optical_only
 from sonar_mast3r.eval.rundir import load_run
@@ -14,15 +13,6 @@ from sonar_mast3r.eval.trajectory import trajectory_errors
 from sonar_mast3r.fusion.config import FusionConfig, ThresholdConfig
 from sonar_mast3r.optical.rectify import RectifyConfig
 from tests.doubles import GroundTruthPointmapDouble, synthetic_dataset
-
-
-@pytest.fixture
-def one_thread():
-    # a few small tensors per step: thread start-up costs more than it gains on a busy CPU
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
 
 
 @pytest.mark.slow

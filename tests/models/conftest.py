@@ -1,4 +1,4 @@
-"""Fixtures of the model tests: the tiny random-weight MASt3R and a one-thread guard."""
+"""Fixtures of the model tests: the tiny random-weight MASt3R (one_thread: tests/conftest.py)."""
 
 from __future__ import annotations
 
@@ -6,19 +6,8 @@ import json
 from pathlib import Path
 
 import pytest
-import torch
 
 from sonar_mast3r.models.mast3r import load_model
-
-
-@pytest.fixture(scope="module")
-def one_thread():
-    """Run a module on one torch thread: tiny tensors gain nothing from threads, and on a busy
-    2-core host OpenMP waits dominate."""
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
 
 
 @pytest.fixture(scope="module")

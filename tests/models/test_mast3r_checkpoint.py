@@ -22,14 +22,7 @@ from sonar_mast3r.models.mast3r import (
 )
 from sonar_mast3r.models.mast3r.checkpoint import alias_groups, check_state_dict
 
-
-@pytest.fixture(scope="module", autouse=True)
-def _one_thread():
-    # Small tensors gain nothing from threads; on a busy 2-core host OpenMP waits dominate.
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
+pytestmark = pytest.mark.usefixtures("one_thread")
 
 
 class _Evil:

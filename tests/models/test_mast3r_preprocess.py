@@ -15,14 +15,7 @@ from sonar_mast3r.io.camera import PinholeCamera
 from sonar_mast3r.models.mast3r import adjust_intrinsics, load_image, prepare_image
 from sonar_mast3r.models.mast3r.preprocess import crop_box_16, resize_long_side
 
-
-@pytest.fixture(scope="module", autouse=True)
-def _one_thread():
-    # Small tensors gain nothing from threads; on a busy 2-core host OpenMP waits dominate.
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
+pytestmark = pytest.mark.usefixtures("one_thread")
 
 
 def _cases(shared_dir: Path):

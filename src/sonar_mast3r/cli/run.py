@@ -110,23 +110,23 @@ def execute(
         "realtime": realtime,
         "speed": speed,
     }
-    paths = write_outputs(
-        out, pipe, extra=extra, wall_s=wall, fallback=acoustic_fallback(pipe, grid, ds, cfg)
-    )
+    cloud = pipe.point_cloud()
+    fallback = acoustic_fallback(len(cloud[0]), pipe, grid, ds, cfg)
+    paths = write_outputs(out, pipe, extra=extra, wall_s=wall, cloud=cloud, fallback=fallback)
     if observer is not None:
         observer.close()
     return json.loads(paths["run.json"].read_text())
 
 
-def acoustic_fallback(pipe, grid, ds, cfg):
-    """``(points, colours, reason)`` of the acoustic model when the optical map is (nearly)
-    empty and ``cfg.fallback.mode == "acoustic"``, else None (paper: optics fail > 12 NTU)."""
+def acoustic_fallback(n: int, pipe, grid, ds, cfg):
+    """``(points, colours, reason)`` of the acoustic model when the optical map (``n`` points)
+    is (nearly) empty and ``cfg.fallback.mode == "acoustic"``, else None (paper: optics fail
+    > 12 NTU)."""
     import numpy as np
 
     fb = cfg.fallback
     if fb.mode != "acoustic":
         return None
-    n = len(pipe.point_cloud()[0])
     if n >= fb.min_points or grid is None or not grid.occupied.any():
         return None
     from sonar_mast3r.eval.baselines import AcousticOnlyConfig, grid_surface_points, project_colors

@@ -144,16 +144,19 @@ def write_outputs(
     *,
     extra: dict[str, Any] | None = None,
     wall_s: float | None = None,
+    cloud: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None,
     fallback: tuple[np.ndarray, np.ndarray, str] | None = None,
 ) -> dict[str, Path]:
     """Write the five run files into ``out``; returns their paths.
+
+    ``cloud``: ``pipe.point_cloud()`` when the caller already has it (it is not recomputed).
 
     ``fallback = (points, colours, reason)`` replaces the optical map in ``reconstruction.ply``
     (the acoustic model when the optics failed); ``run.json`` then says so under ``fallback``.
     """
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    pts, cols, _ = pipe.point_cloud()
+    pts, cols, _ = cloud if cloud is not None else pipe.point_cloud()
     n_optical = len(pts)
     if fallback is not None:
         pts, cols = fallback[0], fallback[1]

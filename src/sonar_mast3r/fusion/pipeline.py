@@ -356,8 +356,9 @@ class Pipeline:
             T_Wf = validate_pose(frame.pose, f"frame {frame.index}", "camera pose")
         except PoseError as exc:
             return self.drop(frame, f"invalid pose: {exc.problem}")
-        if self.mode != "init" and self.model.needs_pose:
-            skip = self._short_baseline(T_Wf)
+        ref = None if self.mode == "init" else self._reference()
+        if ref is not None and self.model.needs_pose:
+            skip = self._short_baseline(T_Wf, ref)
             if skip is not None:
                 return self.drop(frame, skip)
         img = self.rectifier.image(frame.image)
@@ -371,7 +372,7 @@ class Pipeline:
         if self.mode == "init":
             res = self._step_init(frame, T_Wf, img, enc, D_A, timer, info)
         else:
-            res = self._step_track(frame, T_Wf, img, enc, D_A, timer, info)
+            res = self._step_track(frame, T_Wf, img, enc, D_A, timer, info, ref)
         res.ms = {k: round(v, 3) for k, v in timer.ms.items()}
         res.ms["total"] = round(1e3 * (time.perf_counter() - t_all), 3)
         res.cpu_ms = {k: round(v, 3) for k, v in timer.cpu_ms.items()}
@@ -383,17 +384,17 @@ class Pipeline:
                 self.observer.on_map(self)
         return res
 
-    def _short_baseline(self, T_Wf: np.ndarray) -> str | None:
-        """Why a pose-triangulating backend should skip this frame (None: process it).
+    def _short_baseline(self, T_Wf: np.ndarray, ref: FrameState) -> str | None:
+        """Why a pose-triangulating backend should skip this frame against ``ref`` (None:
+        process it).
 
         Right after a keyframe the arm has moved millimetres: such a backend gets no parallax,
         its confidences collapse to C = 1, the match fraction to 0, and the frame would push the
         pipeline into recovery for no optical reason.
         """
         need = self.config.keyframes.track_min_baseline
-        if need <= 0 or self.map.last is None:
+        if need <= 0:
             return None
-        ref = self._reference()
         b = float(np.linalg.norm(ref.T_WC[:3, 3] - T_Wf[:3, 3]))
         if b >= need:
             return None
@@ -456,9 +457,8 @@ class Pipeline:
         r.mode, r.keyframe_id, r.s_p = "keyframe", state.keyframe_id, 1.0
         return r
 
-    def _step_track(self, frame, T_Wf, img, enc, D_A, timer, info) -> FrameResult:
+    def _step_track(self, frame, T_Wf, img, enc, D_A, timer, info, ref) -> FrameResult:
         th = self.config.thresholds
-        ref = self._reference()
         pred = self._predict(enc, ref.enc, T_Wf, ref.T_WC)
         timer.lap("predict")
         est, ok = self._scale(pred.X_ii, pred.C_i, D_A)
