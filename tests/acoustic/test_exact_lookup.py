@@ -37,10 +37,13 @@ def brute_force(carver: ExactCarver, images: np.ndarray) -> np.ndarray:
 
 
 def flat_lookup(carver: ExactCarver, images: np.ndarray) -> np.ndarray:
-    """The carver's lookup table as (B, R, Nc); checks its trailing guard entry."""
+    """The carver's lookup table as (B, R, Nc) bool (frames unpacked from their bits: bit
+    f % 8 of byte [r, f // 8, c]); checks its trailing guard entry."""
     flat = carver.lookup_images(list(images)).numpy()
-    assert not flat[-1]
-    return flat[:-1].reshape(carver.R, len(images), carver.Nc).transpose(1, 0, 2)
+    assert flat[-1] == 0
+    packed = flat[:-1].reshape(carver.R, -(-len(images) // 8), carver.Nc)
+    bits = np.unpackbits(packed, axis=1, count=len(images), bitorder="little")
+    return bits.transpose(1, 0, 2).astype(bool)
 
 
 @pytest.mark.parametrize("dtype", [np.uint8, np.float32])
@@ -65,6 +68,10 @@ def test_lookup_matches_brute_force(dtype, voxel, scale):
     # a second, shorter batch reuses no stale state
     got2 = flat_lookup(carver, images[:2])
     np.testing.assert_array_equal(got2[:, rows], want[:2, rows])
+    # 11 frames: two bytes of frame bits per pixel, the second one partly used
+    order = [0, 1, 2, 2, 0, 1, 1, 2, 0, 2, 1]
+    got11 = flat_lookup(carver, images[order])
+    np.testing.assert_array_equal(got11[:, rows], want[order][:, rows])
 
 
 def test_counts_do_not_depend_on_blocks(monkeypatch):

@@ -8,8 +8,9 @@ Per batch of frames:
    dilated to a voxel's footprint: a pixel of the lookup image is a return when any return
    lies within ``+-footprint * v / 2`` in range and ``+-footprint * v / (2 r)`` in azimuth,
    so the lookup matches the voxel size whatever it is. This runs host-side in numpy /
-   OpenCV over the whole batch (range-major layout, dilation by doubling spans per run of
-   rows sharing a width);
+   OpenCV over the whole batch: the thresholded flags are packed 8 frames to a byte (bit
+   ``f % 8`` of byte ``[r, f // 8, c]``, range-major), so every OR of the dilation (by
+   doubling spans per run of rows sharing a width) covers 8 frames;
 2. the grid is cut into cubic blocks; a conservative test of each block's bounding ball
    against the frustum keeps the few blocks a frame can touch; blocks entirely inside skip
    the per-voxel tests of step 3, and straddling blocks of even edge >= 4 are split into 8
@@ -17,8 +18,8 @@ Per batch of frames:
 3. for every voxel of a kept (sub-)block, its centre in the sonar frame ``s = R^T (c - t)`` is
    an affine function of the voxel index (one broadcast add per axis); the centre is in the
    frustum when ``r_min <= |s| < r_max``, ``|atan2(s_y, s_x)| <= fov / 2`` and
-   ``|elevation| <= aperture / 2``; it then reads range bin ``floor(|s| / dr)`` and beam
-   ``floor((azimuth + fov / 2) / dtheta)``;
+   ``|elevation| <= aperture / 2``; it then reads its frame's bit at range bin
+   ``floor(|s| / dr)`` and beam ``floor((azimuth + fov / 2) / dtheta)``;
 4. ``occ`` and the voxels a kept sub-block's frame missed are accumulated per block with
    ``index_add_``; ``obs`` = frames that kept the sub-block - missed.
 
@@ -155,28 +156,36 @@ class ExactCarver:
         if ws is None:
             R, N, nc, W, hr = self.R, self.N, self.Nc, self._wmax, self.hr
             n_px = self.geometry.cartesian_shape() if self._polar_idx is not None else (0, 0)
+            nb = -(-bsz // 8)  # bytes of packed frame bits per pixel
+            words = -(-(R * nc) // 8)  # a frame's flags padded to whole uint64 words
             ws = {
                 "stack": np.zeros((bsz, n_px[0] * n_px[1] + 1), dtype=dtype),
                 "by_pixel": np.empty((R * N, bsz), dtype=dtype),
                 "polar": np.empty((bsz * R, N), dtype=dtype),
                 "sq": np.empty((bsz * R, N), dtype=np.uint16 if dtype == np.uint8 else dtype),
-                # range-major returns with W zero beams on both sides, and two work arrays
-                "ret": np.zeros((R + 2 * hr, bsz, nc + 2 * W), dtype=np.uint8),
-                "lev": np.zeros((2, (R + 2 * hr) * bsz, nc + 2 * W), dtype=np.uint8),
-                "out": np.zeros(R * bsz * nc + 1, dtype=np.uint8),  # + the guard (0)
+                # 0/1 return flags per frame; frames past bsz (up to 8 * nb) stay 0
+                "flags": np.zeros((8 * nb, 8 * words), dtype=np.bool_),
+                "packed": np.empty((nb, words), dtype=np.uint64),
+                # range-major packed returns with W zero beams on both sides, two work arrays
+                "ret": np.zeros((R + 2 * hr, nb, nc + 2 * W), dtype=np.uint8),
+                "lev": np.zeros((2, (R + 2 * hr) * nb, nc + 2 * W), dtype=np.uint8),
+                "out": np.zeros(R * nb * nc + 1, dtype=np.uint8),  # + the guard (0)
             }
             self._work = {key: ws}  # one batch size at a time (the last batch may be short)
         return ws
 
     def lookup_images(self, images: list[np.ndarray]) -> torch.Tensor:
-        """Footprint-dilated return images: flat bool (R * B * N / sb + 1,), i.e. (R, B,
-        N / sb) (beams pooled by ``sb``) and one trailing False (the out-of-frustum guard).
+        """Footprint-dilated return images, frames packed into bits: flat uint8 (R * nb *
+        N / sb + 1,), i.e. (R, nb, N / sb) with nb = ceil(B / 8) (beams pooled by ``sb``),
+        where bit ``f % 8`` of byte ``[r, f // 8, c]`` is frame f's return flag, and one
+        trailing 0 (the out-of-frustum guard).
 
         Host side in C-speed numpy / OpenCV calls, each over the whole batch: the polar
         gather runs on the frames-innermost transpose of the batch (one index lookup moves
-        every frame's pixel); row statistics are single row reductions; the output is
-        range-major, so that each run of rows sharing an azimuth width is one block, dilated
-        by doubling spans (O(log w) ORs per pixel).
+        every frame's pixel); row statistics are single row reductions; the thresholded
+        flags are packed 8 frames to a byte (by uint64 shifts and ORs), and the packed
+        output is range-major, so that each run of rows sharing an azimuth width is one
+        block, dilated by doubling spans (O(log w) ORs per pixel, each OR covering 8 frames).
         """
         import cv2
 
@@ -219,11 +228,8 @@ class ExactCarver:
         while step < self.sb:
             pooled = np.maximum(pooled[:, 0::2], pooled[:, 1::2])
             step *= 2
-        # thresholded straight into the range-major layout (R, B, nc), with hr zero rows
-        # before and after and W zero beams on each side
-        hr = self.hr
-        ret = ws["ret"]
-        dst = ret[hr : hr + R, :, W : W + nc].transpose(1, 0, 2).view(np.bool_)
+        flags = ws["flags"]
+        dst = flags[:bsz, : R * nc].reshape(bsz, R, nc)
         src = pooled.reshape(bsz, R, nc)
         if dtype == np.uint8:
             # value >= thr  <=>  value > ceil(thr) - 1; rows gated out get 255 (never exceeded)
@@ -233,16 +239,33 @@ class ExactCarver:
         else:
             t = torch.where(gate, thr, float("inf")).numpy()
             np.greater_equal(src, t[:, :, None], out=dst)
+        # frames -> bits: a uint64 word holds the 0/1 flags of 8 beams of one frame, so
+        # shifting frame 8g + j's words by j stays inside each byte, and OR-ing the 8 frames
+        # gives bytes whose bit j is frame 8g + j
+        packed = ws["packed"]
+        nb = packed.shape[0]
+        words = flags.view(np.uint64).reshape(nb, 8, -1)
+        np.copyto(packed, words[:, 0])
+        for j in range(1, 8):
+            np.left_shift(words[:, j], j, out=words[:, j])
+            np.bitwise_or(packed, words[:, j], out=packed)
+        # range-major (R, nb, nc), with hr zero rows before and after and W zero beams on
+        # each side
+        hr = self.hr
+        ret = ws["ret"]
+        ret[hr : hr + R, :, W : W + nc] = (
+            packed.view(np.uint8)[:, : R * nc].reshape(nb, R, nc).transpose(1, 0, 2)
+        )
         lev = ws["lev"]
         ncp = nc + 2 * W
-        cur, span, parity = ret.reshape(-1, bsz * ncp), 1, 0
+        cur, span, parity = ret.reshape(-1, nb * ncp), 1, 0
         if hr > 0:  # range dilation over +-hr rows of the same frame, by doubling spans
             n = 2 * hr + 1
             while 2 * span <= n:
-                nxt = lev[parity].reshape(-1, bsz * ncp)
+                nxt = lev[parity].reshape(-1, nb * ncp)
                 np.bitwise_or(cur[:-span], cur[span:], out=nxt[:-span])
                 cur, span, parity = nxt, 2 * span, 1 - parity
-            nxt = lev[parity].reshape(-1, bsz * ncp)
+            nxt = lev[parity].reshape(-1, nb * ncp)
             np.bitwise_or(cur[:R], cur[n - span : n - span + R], out=nxt[:R])
             cur, parity = nxt, 1 - parity
         # azimuth dilation per run of rows sharing a half-width w, by doubling spans: level s
@@ -250,22 +273,22 @@ class ExactCarver:
         # level-s entries (s the largest power of two <= n). Runs go from far (narrow) to
         # near (wide), so each new level is only built over the rows still to come.
         out_flat = ws["out"]
-        out = out_flat[:-1].reshape(R * bsz, nc)
-        cur, span = cur.reshape(-1, ncp)[: R * bsz], 1
-        first = self._first_row * bsz
+        out = out_flat[:-1].reshape(R * nb, nc)
+        cur, span = cur.reshape(-1, ncp)[: R * nb], 1
+        first = self._first_row * nb
         for a, b, w in reversed(self._runs):
             n = 2 * w + 1
             while 2 * span <= n:
                 nxt = lev[parity]
-                rows = slice(first, b * bsz)
+                rows = slice(first, b * nb)
                 np.bitwise_or(cur[rows, :-span], cur[rows, span:], out=nxt[rows, :-span])
                 cur, span, parity = nxt, 2 * span, 1 - parity
             lo = W - w
-            blk = slice(a * bsz, b * bsz)
+            blk = slice(a * nb, b * nb)
             np.bitwise_or(
                 cur[blk, lo : lo + nc], cur[blk, lo + n - span : lo + n - span + nc], out=out[blk]
             )
-        return torch.from_numpy(out_flat.view(np.bool_)).to(self.device)
+        return torch.from_numpy(out_flat).to(self.device)
 
     def _classify(self, sx, sy, sz, radius: float):
         """Conservative frustum test of balls (sonar-frame centres, float32, any shape):
@@ -339,7 +362,7 @@ class ExactCarver:
                 occ8.zero_()
                 pending = 0
             pending += sl.stop - sl.start
-            table = self.lookup_images(images[sl])  # flat, one trailing False (the guard)
+            table = self.lookup_images(images[sl])  # flat, one trailing 0 (the guard)
             T = torch.as_tensor(poses[sl], device=dev)
             Rw, tw = T[:, :3, :3], T[:, :3, 3]
             fr, blk, full = self._keep_blocks(Rw, tw)
@@ -361,8 +384,10 @@ class ExactCarver:
                 cls = cls.clone()
                 cls[part] = torch.where(fp, 2, torch.where(kp, 1, 0)).to(torch.uint8)
             seen.index_add_(1, blk, (cls > 0).T.to(torch.int32))
-            fbase = (fr * self.Nc).to(torch.float32)
-            row_stride = float((sl.stop - sl.start) * self.Nc)
+            # a frame's returns are bit fr % 8 of the bytes at column offset (fr // 8) * Nc
+            fbase = (torch.div(fr, 8, rounding_mode="floor") * self.Nc).to(torch.float32)
+            fbit = (fr % 8).to(torch.uint8)
+            row_stride = float(-(-(sl.stop - sl.start) // 8) * self.Nc)
             for t, (i, j, q) in enumerate(self._octs):
                 offs = self._sub_ar[t]
                 # the octant's voxels of every block: a strided (h, h, h, n_blocks) view
@@ -377,7 +402,14 @@ class ExactCarver:
                     for c0 in range(0, sel.numel(), per_chunk):
                         ix = sel[c0 : c0 + per_chunk]
                         outside, hit = self._chunk(
-                            s0[ix], ax[ix], fbase[ix], table, row_stride, offs, tests=kind == 1
+                            s0[ix],
+                            ax[ix],
+                            fbase[ix],
+                            fbit[ix],
+                            table,
+                            row_stride,
+                            offs,
+                            tests=kind == 1,
                         )
                         if outside is not None:
                             missed_t.index_add_(3, blk[ix], outside.view(h, h, h, -1))
@@ -389,7 +421,7 @@ class ExactCarver:
         obs = seen.reshape(k, k, k, nblocks) - missed
         return self._unblock(obs), self._unblock(occ)
 
-    def _chunk(self, s0c, axc, fbase, table, row_stride: float, offs, tests: bool = True):
+    def _chunk(self, s0c, axc, fbase, fbit, table, row_stride: float, offs, tests: bool = True):
         """Frustum test and lookup for the voxels of a (sub-)block lattice of K kept blocks:
         uint8 (h^3, K) flags of voxels outside the frustum (None for lattices known to be
         inside) and of hits. ``offs``: the lattice's voxel offsets (metres) per world axis.
@@ -424,7 +456,8 @@ class ExactCarver:
             torch.mul(sz, sz, out=t1)
             h2.mul_(math.tan(self.half_ap) ** 2)
             outside |= t1 > h2
-        # table index (integers, exact in float32 below 2^24): (row * B + frame) * N + column
+        # table index (integers, exact in float32 below 2^24): (row * nb + frame // 8) * N +
+        # column, then bit frame % 8 of that byte
         r2.sqrt_().mul_(self.inv_dr).floor_()
         torch.atan2(sy, sx, out=t1)
         t1.add_(self.half_fov).mul_(self.inv_dtheta / self.sb).floor_()
@@ -433,9 +466,10 @@ class ExactCarver:
             t1.clamp_(0, n_cols - 1)
         t1.add_(r2, alpha=row_stride).add_(fbase)
         if tests:
-            t1.masked_fill_(outside, float(table.numel() - 1))  # the guard reads False
+            t1.masked_fill_(outside, float(table.numel() - 1))  # the guard reads 0
         hit = table.index_select(0, t1.to(torch.int32).reshape(-1)).reshape(n, K)
-        return (outside.view(torch.uint8) if tests else None), hit.view(torch.uint8)
+        hit.bitwise_right_shift_(fbit).bitwise_and_(1)
+        return (outside.view(torch.uint8) if tests else None), hit
 
     def _unblock(self, counts: torch.Tensor) -> torch.Tensor:
         """Blocked (k, k, k, n_blocks) counts -> dense (X, Y, Z)."""
