@@ -46,3 +46,44 @@ def test_not_detected_when_too_few_points(toy_gt):
     assert np.isnan(table.mean_abs_rel_error)
     d = table.to_dict()
     assert d["n_detected"] == 0 and d["objects"][0]["measured"] is None
+
+
+def test_bumpy_floor_is_removed_with_its_heightfield():
+    """A gravel-like floor rising 2 cm around a brick: the plane rule (z < 1 cm) counts the
+    floor as brick; the true heightfield gives the brick's length."""
+    import trimesh
+
+    from sonar_mast3r.io.dataset import FloorHeightfield, ObjectTruth
+
+    xs = ys = np.linspace(-0.4, 0.4, 161)
+    X, Y = np.meshgrid(xs, ys)
+    h = 0.012 + 0.008 * np.sin(X * 40) * np.cos(Y * 33)  # 4-20 mm, everywhere above 1 cm
+    floor = FloorHeightfield(xs, ys, h)
+    v = np.c_[X.ravel(), Y.ravel(), h.ravel()]
+    i = np.arange(160)[:, None] * 161 + np.arange(160)[None, :]
+    f = np.r_[
+        np.c_[i.ravel(), i.ravel() + 1, i.ravel() + 161],
+        np.c_[i.ravel() + 1, i.ravel() + 162, i.ravel() + 161],
+    ]
+    ground = trimesh.Trimesh(v, f, process=False)
+    brick = trimesh.creation.box(extents=(0.20, 0.10, 0.06))
+    brick.apply_translation((0.0, 0.0, 0.02 + 0.03))  # resting on the highest point under it
+    rng = np.random.default_rng(0)
+    pts = np.vstack(
+        [
+            trimesh.sample.sample_surface(ground, 200_000, seed=1)[0],
+            trimesh.sample.sample_surface(brick, 60_000, seed=2)[0],
+        ]
+    ) + rng.normal(0, 0.0005, (260_000, 3))
+    obj = ObjectTruth(
+        "brick",
+        0.20,
+        "obb_max_extent",
+        np.array([0, 0, 0.05]),
+        np.eye(3),
+        np.array([0.20, 0.10, 0.06]),
+    )
+    plane = size_table(pts, [obj]).rows[0]
+    true_floor = size_table(pts, [obj], floor=floor).rows[0]
+    assert plane.rel_error > 0.3  # floor within the 5 cm margin counted: 0.30 m
+    assert true_floor.measured == pytest.approx(0.20, rel=0.02)

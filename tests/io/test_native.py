@@ -26,6 +26,7 @@ from sonar_mast3r.io import (
     SonarGeometry,
     load_dataset,
 )
+from sonar_mast3r.io.dataset import FloorHeightfield
 from sonar_mast3r.io.native import _umask, read_native, write_native
 
 HAS_GT_POSES = "sonar_poses" in {f.name for f in dataclasses.fields(GroundTruth)}
@@ -421,3 +422,41 @@ def test_max_frames(tmp_path):
     if HAS_GT_POSES:
         assert part.ground_truth.sonar_poses.shape == (2, 4, 4)
     assert len(read_native(root, max_frames=0).acoustic.frames) == 0
+
+
+def _with_floor(ds):
+    xs = np.linspace(-0.5, 0.5, 11)
+    ys = np.linspace(-0.4, 0.4, 9)
+    h = 0.01 * np.sin(ys[:, None] * 7) * np.cos(xs[None, :] * 5)
+    ds.ground_truth.floor = FloorHeightfield(xs, ys, h)
+    return ds
+
+
+def test_floor_heightfield_round_trip_and_validation(tmp_path):
+    ds = _with_floor(make_dataset(tmp_path))
+    out = write_native(ds, tmp_path / "native")
+    fl = read_native(out).ground_truth.floor
+    np.testing.assert_array_equal(fl.height, ds.ground_truth.floor.height)
+    np.testing.assert_array_equal(fl.xs, ds.ground_truth.floor.xs)
+    # bilinear: grid points exact, midpoints the mean of their neighbours
+    assert fl.sample(fl.xs[3], fl.ys[2]) == pytest.approx(fl.height[2, 3])
+    mid = fl.sample(0.5 * (fl.xs[3] + fl.xs[4]), fl.ys[2])
+    assert mid == pytest.approx(0.5 * (fl.height[2, 3] + fl.height[2, 4]))
+    assert (
+        read_native(write_native(make_dataset(tmp_path), tmp_path / "b")).ground_truth.floor is None
+    )
+    # bad files are refused with the file and the problem named
+    np.savez(out / "gt" / "floor_height.npz", xs=fl.xs[::-1], ys=fl.ys, height=fl.height)
+    with pytest.raises(DatasetError, match=r"floor_height\.npz.*xs must be evenly increasing"):
+        read_native(out)
+    np.savez(out / "gt" / "floor_height.npz", xs=fl.xs, ys=fl.ys, height=fl.height.T)
+    with pytest.raises(DatasetError, match=r"height must be finite with shape"):
+        read_native(out)
+    np.savez(out / "gt" / "floor_height.npz", xs=fl.xs, height=fl.height)
+    with pytest.raises(DatasetError, match="not a floor heightfield"):
+        read_native(out)
+    bad = _with_floor(make_dataset(tmp_path))
+    bad.ground_truth.floor.height[0, 0] = np.nan
+    with pytest.raises(DatasetError, match="height must be finite"):
+        write_native(bad, tmp_path / "c")
+    assert not (tmp_path / "c").exists()

@@ -28,7 +28,13 @@ from sonar_mast3r.eval.metrics import (
     surface_iou,
     surface_metrics,
 )
-from sonar_mast3r.eval.objects import ObjectSizeConfig, SizeTable, points_in_obb, size_table
+from sonar_mast3r.eval.objects import (
+    ObjectSizeConfig,
+    SizeTable,
+    above_floor,
+    points_in_obb,
+    size_table,
+)
 from sonar_mast3r.eval.rundir import RunOutputs
 from sonar_mast3r.eval.trajectory import (
     TrajectoryMetrics,
@@ -90,8 +96,7 @@ class PreparedGroundTruth:
         near = np.zeros(len(self.samples), dtype=bool)
         for o in gt.objects:
             near |= points_in_obb(self.samples, o, cfg.object_margin)
-        floor = cfg.objects.floor_z + cfg.objects.floor_clearance
-        self.object_mask = near & (self.samples[:, 2] >= floor)
+        self.object_mask = near & above_floor(self.samples, cfg.objects, gt.floor)
         self.object_samples = self.samples[self.object_mask]
 
     def object_region(self, points: np.ndarray) -> np.ndarray:
@@ -101,8 +106,7 @@ class PreparedGroundTruth:
         near = np.zeros(len(points), dtype=bool)
         for o in self.gt.objects:
             near |= points_in_obb(points, o, cfg.objects.margin)
-        floor = cfg.objects.floor_z + cfg.objects.floor_clearance
-        return points[near & (points[:, 2] >= floor)]
+        return points[near & above_floor(points, cfg.objects, self.gt.floor)]
 
     @classmethod
     def from_dataset(cls, dataset: Dataset, config: EvalConfig | None = None):
@@ -307,7 +311,7 @@ def evaluate_points(
         res.objects_surface = surface_metrics(
             prepared.object_region(pts), prepared.object_samples, cfg.thresholds
         )
-        res.sizes = size_table(pts, prepared.gt.objects, cfg.objects)
+        res.sizes = size_table(pts, prepared.gt.objects, cfg.objects, prepared.gt.floor)
     elif prepared.gt.objects:
         res.sizes = size_table(np.zeros((0, 3)), prepared.gt.objects, cfg.objects)
     if traj_T_est is not None:

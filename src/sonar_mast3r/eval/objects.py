@@ -2,8 +2,12 @@
 
 Follows spec-simulator §7.3 ("Object size error") and the layout of the paper's Table II:
 for each GT object, the reconstructed points inside its oriented box inflated by
-``margin`` (5 cm), minus floor points (``z < floor_z + floor_clearance``), after a radius
-outlier filter, give a robust extent:
+``margin`` (5 cm), minus floor points, after a radius outlier filter, give a robust extent.
+Floor points are those below ``h(x, y) + floor_clearance``, where ``h`` is the true floor
+height (:class:`~sonar_mast3r.io.dataset.FloorHeightfield`) when the ground truth has one,
+else the plane ``floor_z``: on the simulated gravel floor the relief around an object reaches
+1-2 cm, so the plane rule alone counts true floor as object (the GT surface itself measures a
+brick 24 % too long that way, and exactly with the heightfield).
 
 * ``size_definition == "obb_max_extent"``: the extent along the GT box axis ``size_axis``
   (default: the axis of the largest GT extent) — a trimmed range of the points' projections.
@@ -25,7 +29,7 @@ import numpy as np
 from pydantic import BaseModel, Field
 from scipy.spatial import cKDTree
 
-from sonar_mast3r.io.dataset import ObjectTruth
+from sonar_mast3r.io.dataset import FloorHeightfield, ObjectTruth
 
 
 class ObjectSizeConfig(BaseModel):
@@ -129,11 +133,27 @@ def _size_axis(obj: ObjectTruth) -> int:
     return int(obj.size_axis) if obj.size_axis is not None else int(np.argmax(obj.extents))
 
 
-def object_points(points: np.ndarray, obj: ObjectTruth, cfg: ObjectSizeConfig) -> np.ndarray:
+def above_floor(
+    points: np.ndarray, cfg: ObjectSizeConfig, floor: FloorHeightfield | None = None
+) -> np.ndarray:
+    """Boolean mask (N,) of points at least ``floor_clearance`` above the floor (the true
+    heightfield if given, else the plane ``floor_z``)."""
+    p = np.asarray(points)
+    base = cfg.floor_z if floor is None else floor.sample(p[:, 0], p[:, 1])
+    return p[:, 2] >= base + cfg.floor_clearance
+
+
+def object_points(
+    points: np.ndarray,
+    obj: ObjectTruth,
+    cfg: ObjectSizeConfig,
+    floor: FloorHeightfield | None = None,
+) -> np.ndarray:
     """The reconstructed points attributed to ``obj``, in the object's box frame (N, 3)."""
     pts = np.asarray(points, dtype=np.float64).reshape(-1, 3)
     pts = pts[np.all(np.isfinite(pts), axis=1)]
-    sel = points_in_obb(pts, obj, cfg.margin) & (pts[:, 2] >= cfg.floor_z + cfg.floor_clearance)
+    sel = points_in_obb(pts, obj, cfg.margin)
+    sel[sel] = above_floor(pts[sel], cfg, floor)
     sel_pts = _radius_filter(pts[sel], cfg.outlier_radius, cfg.outlier_min_neighbors)
     return (sel_pts - obj.center) @ np.asarray(obj.rotation)
 
@@ -163,13 +183,17 @@ def measure_size(local: np.ndarray, obj: ObjectTruth, cfg: ObjectSizeConfig) -> 
 
 
 def size_table(
-    points: np.ndarray, objects: list[ObjectTruth], cfg: ObjectSizeConfig | None = None
+    points: np.ndarray,
+    objects: list[ObjectTruth],
+    cfg: ObjectSizeConfig | None = None,
+    floor: FloorHeightfield | None = None,
 ) -> SizeTable:
-    """Measure every GT object in the reconstructed points (N, 3, world frame)."""
+    """Measure every GT object in the reconstructed points (N, 3, world frame); ``floor``:
+    the true floor heights, if known (else the plane ``cfg.floor_z``)."""
     cfg = cfg or ObjectSizeConfig()
     rows = []
     for obj in objects:
-        local = object_points(points, obj, cfg)
+        local = object_points(points, obj, cfg, floor)
         if len(local) < cfg.min_points:
             rows.append(
                 ObjectSize(obj.name, float(obj.size), obj.size_definition, None, len(local))

@@ -77,6 +77,35 @@ class ObjectTruth:
 
 
 @dataclass(eq=False)
+class FloorHeightfield:
+    """The floor's true height ``z = h(x, y)`` on a regular grid (world frame, metres).
+
+    ``xs`` (nx,) and ``ys`` (ny,) are evenly spaced, increasing grid coordinates; ``height``
+    is (ny, nx). Object sizes subtract floor points against it (a gravel floor is not the
+    plane ``z = 0``: its relief reaches the 1 cm floor clearance, see ``docs/evaluation.md``).
+    """
+
+    xs: np.ndarray
+    ys: np.ndarray
+    height: np.ndarray
+
+    def sample(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
+        """Bilinear height at world ``(x, y)`` (any matching shapes); outside the grid the
+        nearest edge value."""
+        xs, ys, h = self.xs, self.ys, self.height
+        fx = np.clip((np.asarray(x) - xs[0]) / (xs[1] - xs[0]), 0, len(xs) - 1.001)
+        fy = np.clip((np.asarray(y) - ys[0]) / (ys[1] - ys[0]), 0, len(ys) - 1.001)
+        ix, iy = np.floor(fx).astype(int), np.floor(fy).astype(int)
+        ax, ay = fx - ix, fy - iy
+        return (
+            h[iy, ix] * (1 - ax) * (1 - ay)
+            + h[iy, ix + 1] * ax * (1 - ay)
+            + h[iy + 1, ix] * (1 - ax) * ay
+            + h[iy + 1, ix + 1] * ax * ay
+        )
+
+
+@dataclass(eq=False)
 class GroundTruth:
     """Exact scene truth (simulated datasets): meshes, objects, optional occupancy."""
 
@@ -89,6 +118,8 @@ class GroundTruth:
     *measured* ones), float64; simulated datasets only."""
     camera_poses: np.ndarray | None = None
     """True camera-to-world poses (N, 4, 4) of the optical frames, float64."""
+    floor: FloorHeightfield | None = None
+    """True floor heights, if the floor is not flat (simulated gravel floor)."""
 
 
 @dataclass(eq=False)

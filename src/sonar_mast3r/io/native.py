@@ -14,6 +14,7 @@ The full specification is ``docs/dataset-format.md``; in short (paths relative t
     gt/occupancy_<mm>mm.npz          OccupancyGrid.save format
     gt/acoustic_poses.csv            true sonar poses (the frames carry the measured ones)
     gt/optical_poses.csv             true camera poses
+    gt/floor_height.npz              xs (nx,), ys (ny,), height (ny, nx): true floor z = h(x, y)
 
 File number k (``000000`` ...) is the k-th frame of the pass; ``index`` in the CSV keeps the
 frame's own ``index``. Conventions: poses are sensor-to-world float64, ``p_world = T @ p``;
@@ -50,6 +51,7 @@ from sonar_mast3r.io.dataset import (
     AcousticPass,
     Calibration,
     Dataset,
+    FloorHeightfield,
     GroundTruth,
     ObjectTruth,
     OpticalPass,
@@ -159,6 +161,7 @@ class GroundTruthMeta(_Strict):
     occupancy: str | None = None
     acoustic_poses: str | None = None
     optical_poses: str | None = None
+    floor: str | None = None
 
 
 class ObjectMeta(_Strict):
@@ -397,6 +400,10 @@ def _write_ground_truth(ds: Dataset, root: Path, target: Path) -> dict[str, Any]
         name = f"occupancy_{mm:g}mm.npz"
         gt.occupancy.save(d / name)
         out["occupancy"] = f"gt/{name}"
+    if gt.floor is not None:
+        fl = _check_floor(gt.floor, target)
+        np.savez(d / "floor_height.npz", xs=fl.xs, ys=fl.ys, height=fl.height)
+        out["floor"] = "gt/floor_height.npz"
     for attr, pass_, key in (
         ("sonar_poses", ds.acoustic, "acoustic_poses"),
         ("camera_poses", ds.optical, "optical_poses"),
@@ -760,6 +767,14 @@ def _read_ground_truth(
         kwargs["objects"] = _read_objects(root, _existing(root, m.objects))
     if m.occupancy is not None:
         kwargs["occupancy"] = OccupancyGrid.load(_existing(root, m.occupancy))
+    if m.floor is not None:
+        path = _existing(root, m.floor)
+        try:
+            with np.load(path, allow_pickle=False) as z:
+                arrays = {k: np.asarray(z[k], dtype=np.float64) for k in ("xs", "ys", "height")}
+        except (OSError, ValueError, KeyError) as e:
+            raise DatasetError(path, f"not a floor heightfield (xs, ys, height): {e}") from e
+        kwargs["floor"] = _check_floor(FloorHeightfield(**arrays), path)
     gt_fields = {f.name for f in dataclasses.fields(GroundTruth)}
     for key, attr, pass_, pmeta in (
         ("acoustic_poses", "sonar_poses", acoustic, meta.acoustic),
@@ -775,6 +790,24 @@ def _read_ground_truth(
         if attr in gt_fields:  # older GroundTruth without true poses: skip them
             kwargs[attr] = poses
     return GroundTruth(**kwargs)
+
+
+def _check_floor(fl: FloorHeightfield, where: Path) -> FloorHeightfield:
+    """A floor heightfield as float64 arrays, or a :class:`DatasetError` naming the problem."""
+    xs, ys, h = (np.asarray(a, dtype=np.float64) for a in (fl.xs, fl.ys, fl.height))
+    for name, a in (("xs", xs), ("ys", ys)):
+        if a.ndim != 1 or a.size < 2 or not np.all(np.isfinite(a)):
+            raise DatasetError(where, f"floor heightfield: {name} must be >= 2 finite values")
+        step = np.diff(a)
+        if not (np.all(step > 0) and np.allclose(step, step[0], rtol=1e-6, atol=1e-12)):
+            raise DatasetError(where, f"floor heightfield: {name} must be evenly increasing")
+    if h.shape != (ys.size, xs.size) or not np.all(np.isfinite(h)):
+        raise DatasetError(
+            where,
+            f"floor heightfield: height must be finite with shape (len(ys), len(xs)) = "
+            f"{(ys.size, xs.size)}, got {h.shape}",
+        )
+    return FloorHeightfield(xs, ys, h)
 
 
 def _read_objects(root: Path, path: Path) -> list[ObjectTruth]:

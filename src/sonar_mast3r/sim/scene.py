@@ -17,6 +17,7 @@ import numpy as np
 import trimesh
 
 from sonar_mast3r.errors import ConfigError
+from sonar_mast3r.io.dataset import FloorHeightfield
 from sonar_mast3r.sim.config import SceneConfig
 
 #: Paper sizes (Table II) in metres.
@@ -105,31 +106,6 @@ class SceneObject:
 
 
 @dataclass(eq=False)
-class Floor:
-    """Heightfield ``z = h(x, y)`` on a regular grid (metres, world frame)."""
-
-    xs: np.ndarray
-    ys: np.ndarray
-    height: np.ndarray
-    """(len(ys), len(xs)) float64."""
-
-    def sample(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
-        """Bilinear height at world (x, y); outside the grid the edge value."""
-        dx = self.xs[1] - self.xs[0]
-        fx = np.clip((np.asarray(x) - self.xs[0]) / dx, 0, len(self.xs) - 1.001)
-        fy = np.clip((np.asarray(y) - self.ys[0]) / dx, 0, len(self.ys) - 1.001)
-        ix, iy = np.floor(fx).astype(int), np.floor(fy).astype(int)
-        ax, ay = fx - ix, fy - iy
-        h = self.height
-        return (
-            h[iy, ix] * (1 - ax) * (1 - ay)
-            + h[iy, ix + 1] * ax * (1 - ay)
-            + h[iy + 1, ix] * (1 - ax) * ay
-            + h[iy + 1, ix + 1] * ax * ay
-        )
-
-
-@dataclass(eq=False)
 class Scene:
     """Meshes and materials of the tank. Geometry index i of :attr:`meshes` has
     material :attr:`mesh_material` [i] and instance id :attr:`mesh_instance` [i]."""
@@ -138,7 +114,7 @@ class Scene:
     mesh_material: np.ndarray
     mesh_instance: np.ndarray
     objects: list[SceneObject]
-    floor: Floor | None
+    floor: FloorHeightfield | None
     textures: dict[str, np.ndarray] = field(default_factory=dict)
     """Material name -> (T, T, 3) float32 linear albedo tile."""
     tank_radius: float = 1.05
@@ -387,7 +363,7 @@ def _worley(rng: np.random.Generator, n: int, cells: int) -> tuple[np.ndarray, n
     return ident, d2 - d1
 
 
-def build_floor(cfg: SceneConfig, seed: int) -> tuple[Floor, trimesh.Trimesh]:
+def build_floor(cfg: SceneConfig, seed: int) -> tuple[FloorHeightfield, trimesh.Trimesh]:
     """Gravel/sediment heightfield (fBm + pebbles) and its triangle mesh."""
     rng = stream(seed, "floor_height")
     half = cfg.tank_radius_m + 0.03
@@ -399,7 +375,7 @@ def build_floor(cfg: SceneConfig, seed: int) -> tuple[Floor, trimesh.Trimesh]:
     _ids, edge = _worley(rng, n, max(16, int((n / cell_px) ** 2)))
     dome = np.clip(edge / (cell_px * 0.5), 0, 1) ** 0.5 * 0.003
     h = base + dome - dome.mean()
-    floor = Floor(xs, xs.copy(), h)
+    floor = FloorHeightfield(xs, xs.copy(), h)
     X, Y = np.meshgrid(xs, xs)
     verts = np.stack([X.ravel(), Y.ravel(), h.ravel()], 1)
     idx = np.arange(n * n).reshape(n, n)

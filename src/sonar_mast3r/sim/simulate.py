@@ -267,6 +267,7 @@ class Simulator:
             occupancy=occ,
             sonar_poses=self.sonar_poses[2].copy(),
             camera_poses=self.camera_poses[2].copy(),
+            floor=self.scene.floor,
         )
 
     def metadata(self, ntu: float, preset: str | None) -> dict:
