@@ -38,10 +38,9 @@ def brute_force(carver: ExactCarver, images: np.ndarray) -> np.ndarray:
 
 def flat_lookup(carver: ExactCarver, images: np.ndarray) -> np.ndarray:
     """The carver's lookup table as (B, R, Nc) bool (frames unpacked from their bits: bit
-    f % 8 of byte [r, f // 8, c]); checks its trailing guard entry."""
+    f % 8 of byte [r, f // 8, c])."""
     flat = carver.lookup_images(list(images)).numpy()
-    assert flat[-1] == 0
-    packed = flat[:-1].reshape(carver.R, -(-len(images) // 8), carver.Nc)
+    packed = flat.reshape(carver.R, -(-len(images) // 8), carver.Nc)
     bits = np.unpackbits(packed, axis=1, count=len(images), bitorder="little")
     return bits.transpose(1, 0, 2).astype(bool)
 

@@ -169,16 +169,15 @@ class ExactCarver:
                 # range-major packed returns with W zero beams on both sides, two work arrays
                 "ret": np.zeros((R + 2 * hr, nb, nc + 2 * W), dtype=np.uint8),
                 "lev": np.zeros((2, (R + 2 * hr) * nb, nc + 2 * W), dtype=np.uint8),
-                "out": np.zeros(R * nb * nc + 1, dtype=np.uint8),  # + the guard (0)
+                "out": np.zeros(R * nb * nc, dtype=np.uint8),
             }
             self._work = {key: ws}  # one batch size at a time (the last batch may be short)
         return ws
 
     def lookup_images(self, images: list[np.ndarray]) -> torch.Tensor:
         """Footprint-dilated return images, frames packed into bits: flat uint8 (R * nb *
-        N / sb + 1,), i.e. (R, nb, N / sb) with nb = ceil(B / 8) (beams pooled by ``sb``),
-        where bit ``f % 8`` of byte ``[r, f // 8, c]`` is frame f's return flag, and one
-        trailing 0 (the out-of-frustum guard).
+        N / sb,), i.e. (R, nb, N / sb) with nb = ceil(B / 8) (beams pooled by ``sb``), where
+        bit ``f % 8`` of byte ``[r, f // 8, c]`` is frame f's return flag.
 
         Host side in C-speed numpy / OpenCV calls, each over the whole batch: the polar
         gather runs on the frames-innermost transpose of the batch (one index lookup moves
@@ -273,7 +272,7 @@ class ExactCarver:
         # level-s entries (s the largest power of two <= n). Runs go from far (narrow) to
         # near (wide), so each new level is only built over the rows still to come.
         out_flat = ws["out"]
-        out = out_flat[:-1].reshape(R * nb, nc)
+        out = out_flat.reshape(R * nb, nc)
         cur, span = cur.reshape(-1, ncp)[: R * nb], 1
         first = self._first_row * nb
         for a, b, w in reversed(self._runs):
@@ -362,7 +361,7 @@ class ExactCarver:
                 occ8.zero_()
                 pending = 0
             pending += sl.stop - sl.start
-            table = self.lookup_images(images[sl])  # flat, one trailing 0 (the guard)
+            table = self.lookup_images(images[sl])  # flat (R, nb, Nc) packed frame bits
             T = torch.as_tensor(poses[sl], device=dev)
             Rw, tw = T[:, :3, :3], T[:, :3, 3]
             fr, blk, full = self._keep_blocks(Rw, tw)
@@ -465,11 +464,14 @@ class ExactCarver:
             r2.clamp_(max=n_rows - 1)
             t1.clamp_(0, n_cols - 1)
         t1.add_(r2, alpha=row_stride).add_(fbase)
-        if tests:
-            t1.masked_fill_(outside, float(table.numel() - 1))  # the guard reads 0
         hit = table.index_select(0, t1.to(torch.int32).reshape(-1)).reshape(n, K)
-        hit.bitwise_right_shift_(fbit).bitwise_and_(1)
-        return (outside.view(torch.uint8) if tests else None), hit
+        hit.bitwise_right_shift_(fbit)
+        if not tests:
+            return None, hit.bitwise_and_(1)
+        # voxels outside read a clamped (valid) entry and are masked off (an AND of uint8
+        # flags is far cheaper than a masked_fill_ of the indices)
+        hit.bitwise_and_(outside.logical_not().view(torch.uint8))
+        return outside.view(torch.uint8), hit
 
     def _unblock(self, counts: torch.Tensor) -> torch.Tensor:
         """Blocked (k, k, k, n_blocks) counts -> dense (X, Y, Z)."""
