@@ -207,8 +207,7 @@ class ExactCarver:
         sq = ws["sq"]
         if dtype == np.uint8:
             s1 = cv2.reduce(polar, 1, cv2.REDUCE_SUM, dtype=cv2.CV_32S).astype(np.float64)
-            np.copyto(sq, polar)  # widening copy + in-place square: the fastest numpy way
-            np.multiply(sq, sq, out=sq)
+            np.square(polar, dtype=np.uint16, out=sq)  # widening square: one pass
             # float32 sums of integers are exact while the total stays below 2^24
             s2 = cv2.reduce(sq, 1, cv2.REDUCE_SUM, dtype=cv2.CV_32F).astype(np.float64)
             big = np.flatnonzero(s2 >= 2**24)
@@ -316,17 +315,20 @@ class ExactCarver:
         return keep, full
 
     def _keep_blocks(self, Rw: torch.Tensor, tw: torch.Tensor):
-        """(frame, block) pairs whose block may intersect the frustum, and whether the block
-        lies entirely inside it (:meth:`_classify` of the blocks' bounding balls, from float32
-        (B, 3, n_blocks) centres relative to the grid origin)."""
+        """(frame, block) pairs whose block may intersect the frustum: those straddling its
+        boundary first, then those lying entirely inside it, and the number of the former
+        (:meth:`_classify` of the blocks' bounding balls, from float32 (B, 3, n_blocks)
+        centres relative to the grid origin). Grouped by kind, the pairs of each kind are
+        processed as contiguous slices (the counts do not depend on the pairs' order)."""
         o = self._origin64
         # s = R^T (c - t): (B, 3, n) = (B, 3, 3) @ (3, n) - (B, 3, 1)
         t32 = torch.einsum("bkj,bk->bj", Rw, tw - o).float()
         s = torch.matmul(Rw.float().transpose(1, 2), self._block_centre32)
         s.sub_(t32[:, :, None])
         keep, full = self._classify(*s.unbind(1), self.block_radius)
-        fr, blk = keep.nonzero(as_tuple=True)
-        return fr, blk, full[fr, blk]
+        fp, bp = (keep & ~full).nonzero(as_tuple=True)  # "inside" implies "may intersect"
+        ff, bf = full.nonzero(as_tuple=True)
+        return torch.cat((fp, ff)), torch.cat((bp, bf)), fp.numel()
 
     def run(self, images, poses: np.ndarray, *, progress: bool = False):
         """Carve frames; returns int32 obs, occ counts (X, Y, Z) on the device.
@@ -364,25 +366,44 @@ class ExactCarver:
             table = self.lookup_images(images[sl])  # flat (R, nb, Nc) packed frame bits
             T = torch.as_tensor(poses[sl], device=dev)
             Rw, tw = T[:, :3, :3], T[:, :3, 3]
-            fr, blk, full = self._keep_blocks(Rw, tw)
-            if fr.numel() == 0:
+            fr, blk, n_part = self._keep_blocks(Rw, tw)  # pairs [0, n_part) straddle
+            n_pairs = fr.numel()
+            if n_pairs == 0:
                 continue
-            # sonar-frame centre of each kept block's first voxel and the per-axis steps
-            Rk = Rw[fr]
-            s0 = ((self._block_first[blk] - tw[fr])[:, :, None] * Rk).sum(1).float()
-            ax = Rk.float()  # row i = sonar coords of a unit step along world axis i
-            # per (pair, sub-block): 0 skip, 1 test every voxel, 2 inside
-            cls = torch.where(full, 2, 1).to(torch.uint8)[:, None].expand(-1, n_sub)
+            # sonar-frame centre of each kept block's first voxel, s0_j = sum_i d_i R_ij in
+            # float64 (summed left to right), and the per-axis steps (row i of ax = sonar
+            # coords of a unit step along world axis i)
+            d = self._block_first.index_select(0, blk) - tw.index_select(0, fr)
+            Rk = Rw.reshape(-1, 9).index_select(0, fr)
+            s0 = d[:, 0:1] * Rk[:, 0:3]
+            s0 += d[:, 1:2] * Rk[:, 3:6]
+            s0 += d[:, 2:3] * Rk[:, 6:9]
+            s0 = s0.float()
+            ax = Rw.float().reshape(-1, 9).index_select(0, fr).view(-1, 3, 3)
+            inside = slice(n_part, n_pairs)
+            # per octant: the pairs whose voxels are tested (1) and those inside (2), as
+            # slices of the pairs or index tensors
+            groups = [{1: [slice(0, n_part)], 2: [inside]}]
+            ones = torch.ones((), dtype=torch.int32, device=dev)
             if n_sub > 1:
-                part = (~full).nonzero(as_tuple=True)[0]
-                # sub-block centres: first voxel + (octant * h + (h - 1) / 2) voxels per axis
+                # straddling blocks' sub-block centres: first voxel + (octant * h + (h - 1) /
+                # 2) voxels per axis; 0 skip, 1 test every voxel, 2 inside
+                part = slice(0, n_part)
                 c = s0[part, None, :] + torch.einsum(
                     "tj,kjd->ktd", self._sub_offset, ax[part]
-                )  # (P, 8, 3)
+                )  # (n_part, 8, 3)
                 kp, fp = self._classify(c[..., 0], c[..., 1], c[..., 2], self.sub_radius)
-                cls = cls.clone()
-                cls[part] = torch.where(fp, 2, torch.where(kp, 1, 0)).to(torch.uint8)
-            seen.index_add_(1, blk, (cls > 0).T.to(torch.int32))
+                cls = torch.where(fp, 2, torch.where(kp, 1, 0)).to(torch.uint8)
+                seen.index_add_(1, blk[part], (cls > 0).T.to(torch.int32))
+                groups = [
+                    {kind: [(cls[:, t] == kind).nonzero(as_tuple=True)[0]] for kind in (1, 2)}
+                    for t in range(n_sub)
+                ]
+                for g in groups:
+                    g[2].append(inside)
+                seen.index_add_(1, blk[inside], ones.expand(n_sub, n_pairs - n_part))
+            else:
+                seen.index_add_(1, blk, ones.expand(1, n_pairs))
             # a frame's returns are bit fr % 8 of the bytes at column offset (fr // 8) * Nc
             fbase = (torch.div(fr, 8, rounding_mode="floor") * self.Nc).to(torch.float32)
             fbit = (fr % 8).to(torch.uint8)
@@ -396,10 +417,8 @@ class ExactCarver:
                     slice(q * h, (q + 1) * h),
                 )
                 missed_t, occ_t = missed8[oct_], occ8[oct_]
-                for kind in (1, 2):
-                    sel = (cls[:, t] == kind).nonzero(as_tuple=True)[0]
-                    for c0 in range(0, sel.numel(), per_chunk):
-                        ix = sel[c0 : c0 + per_chunk]
+                for kind, sels in groups[t].items():
+                    for ix in _pieces(sels, per_chunk):
                         outside, hit = self._chunk(
                             s0[ix],
                             ax[ix],
@@ -481,6 +500,18 @@ class ExactCarver:
         dense = dense.reshape(nx * k, ny * k, nz * k)
         X, Y, Z = self.spec.shape
         return dense[:X, :Y, :Z].contiguous()
+
+
+def _pieces(sels: list, size: int):
+    """Row selections of at most ``size`` rows each from ``sels`` (slices stay slices, i.e.
+    views; index tensors are split)."""
+    for sel in sels:
+        if isinstance(sel, slice):
+            for a in range(sel.start, sel.stop, size):
+                yield slice(a, min(a + size, sel.stop))
+        else:
+            for a in range(0, sel.numel(), size):
+                yield sel[a : a + size]
 
 
 def _require_uniform_tables(g: SonarGeometry) -> None:
