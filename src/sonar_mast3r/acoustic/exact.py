@@ -306,8 +306,10 @@ class ExactCarver:
         full = (d < self.r_max - rho) & (d > self.r_min + rho) & (el_dist < -rho)
         if self.half_fov < math.pi / 2:
             ca, sa = math.cos(self.half_fov), math.sin(self.half_fov)
-            # signed distances to the two azimuth planes through the sonar (> 0 outside)
-            az = torch.maximum(ca * sy - sa * sx, -ca * sy - sa * sx)
+            # larger signed distance to the two azimuth planes through the sonar (> 0
+            # outside): max(ca sy - sa sx, -ca sy - sa sx) = |ca sy| - sa sx, also in float
+            # (negation is exact and rounding monotone)
+            az = (ca * sy).abs_().sub_(sa * sx)
             keep &= az < rho
             full &= az < -rho
         else:
