@@ -214,3 +214,42 @@ def test_tile_cones_bound_their_rays():
     gap = (r - axis[tile]).norm(dim=1)
     assert torch.all(gap <= chord[tile] + 1e-6)
     assert len(axis) == 16 * 16 and float(chord.max()) < 0.3
+
+
+@pytest.mark.parametrize(
+    "settings",
+    [
+        {},
+        {"CONE_LEVELS": (16, 8, 4)},
+        {"CONE_LEVELS": (8,), "COMPACT": 0.0, "COMPACT_MIN_TILES": 0},
+        {"CONE_LEVELS": (4,), "COMPACT": 1.0, "MARCH_STEPS": 2},
+    ],
+    ids=["default", "three-levels", "compact-always", "compact-never"],
+)
+@pytest.mark.parametrize(
+    "cam_pos", [(-0.3, 0.25, 0.2), (-0.999, 0.449, 0.5999)], ids=["mid", "edge"]
+)
+def test_inside_march_settings_agree(monkeypatch, settings, cam_pos):
+    """The camera-inside march (cone levels, tile compaction, padding that stops a ray) gives
+    the general march's depth exactly, with an image size that is no multiple of the tiles
+    and rays that leave the grid (misses) next to its faces."""
+    import sonar_mast3r.acoustic.render as render
+
+    for name, value in settings.items():
+        monkeypatch.setattr(render, name, value)
+    rng = np.random.default_rng(17)
+    occ = rng.random((36, 30, 24)) < 0.01
+    occ[:, :, 0] = True  # a floor
+    grid = OccupancyGrid(occ, ORIGIN.copy(), V)
+    cam = FisheyeCamera(37, 23, 9.0, 9.0, 18.0, 11.0, (0.05, -0.01, 0.0, 0.0))
+    r = DepthRenderer(grid, cam)
+    for angle in (0.3, 1.9):
+        T = looking_down(0.3)
+        T[:3, :3] = T[:3, :3] @ np.array(
+            [[np.cos(angle), 0, np.sin(angle)], [0, 1, 0], [-np.sin(angle), 0, np.cos(angle)]]
+        )
+        T[:3, 3] = cam_pos
+        fast = r.render(T).numpy()
+        general = r.render(T, max_range=100.0).numpy()
+        assert 0.05 < np.isfinite(fast).mean() < 0.95
+        np.testing.assert_array_equal(fast, general)

@@ -31,6 +31,19 @@ _SQRT3 = math.sqrt(3.0)
 CONE_TILE = 4
 #: Cone steps of the pre-pass, at most (it stops earlier once no cone advances).
 CONE_ITERATIONS = 24
+#: Tile sides (pixels) of the cone levels of the camera-inside pre-pass, coarse to fine;
+#: each a multiple of the next, the last a multiple of CONE_TILE.
+CONE_LEVELS = (16,)
+#: A cone whose step falls to this many voxels stops (camera-inside pre-pass).
+CONE_STALL = 0.5
+#: Cone steps between the checks whether any cone still advances.
+CONE_CHECK = 4
+#: March steps between the checks for finished tiles (camera inside the grid).
+MARCH_STEPS = 1
+#: Fraction of finished tiles that triggers a compaction (camera inside the grid).
+COMPACT = 0.25
+#: No compaction below this many active tiles (camera inside the grid).
+COMPACT_MIN_TILES = 64
 
 
 def skip_table(occupied: np.ndarray) -> np.ndarray:
@@ -71,13 +84,14 @@ def box_skip_table(occupied: np.ndarray) -> np.ndarray:
     return skip.astype(np.int16)
 
 
-def padded_gap_table(occupied: np.ndarray) -> np.ndarray:
-    """Cube-to-cube gap (voxels) from every voxel of the grid padded by one voxel to the
+def padded_gap_table(occupied: np.ndarray, pad: int = 1, walls: bool = False) -> np.ndarray:
+    """Cube-to-cube gap (voxels) from every voxel of the grid padded by ``pad`` voxels to the
     nearest occupied cube (see :func:`box_skip_table`); -1 for occupied voxels.
-    float32 (X + 2, Y + 2, Z + 2): index ``i + 1`` is grid voxel ``i``."""
+    ``walls=True`` counts the padding as occupied too (a gap never reaches out of the grid).
+    float32 (X + 2 pad, Y + 2 pad, Z + 2 pad): index ``i + pad`` is grid voxel ``i``."""
     from scipy.ndimage import binary_dilation, distance_transform_edt
 
-    occ = np.pad(np.asarray(occupied, dtype=bool), 1)
+    occ = np.pad(np.asarray(occupied, dtype=bool), pad, constant_values=walls)
     if not occ.any():
         return np.full(occ.shape, 1e9, dtype=np.float32)
     grown = binary_dilation(occ, structure=np.ones((3, 3, 3), bool))
@@ -144,17 +158,60 @@ class DepthRenderer:
         # one free voxel (skip 1) around the grid so clamped sample indices need no test
         padded = np.pad(table, 1, constant_values=1).astype(np.float32)
         self._skip_padded = torch.as_tensor(padded.reshape(-1), device=dev)
-        # the same with a border that stops rays (skip 0) and the occupancy to tell hits
-        stop = np.pad(table, 1, constant_values=0).astype(np.float32)
-        self._skip_stop = torch.as_tensor(stop.reshape(-1), device=dev)
-        occ_p = np.pad(np.asarray(grid.occupied, dtype=bool), 1)
-        self._occ_padded = torch.as_tensor(occ_p.reshape(-1), device=dev)
         rays = camera.rays(dev, torch.float64)
         self._rays = rays.reshape(-1, 3).float()  # (HW, 3) unit
         self.any_occupied = bool(np.asarray(grid.occupied).any())
         # cone pre-pass: a cone per tile of pixels proves a start sample for all its rays
         self._gap_padded = torch.as_tensor(padded_gap_table(grid.occupied).reshape(-1), device=dev)
         self._cone_axis, self._cone_chord, self._pixel_tile = tile_cones(rays, CONE_TILE)
+        self._setup_inside(table, rays)
+
+    def _setup_inside(self, table: np.ndarray, rays: torch.Tensor) -> None:
+        """Tables and tile-ordered rays of :meth:`_march_inside` (one camera inside the grid).
+
+        Both tables are padded by two voxel layers and looked up at ``strides . i`` from a
+        view that starts at the flat offset of voxel (1, 1, 1): ``i`` is then a voxel of the
+        one-voxel-padded coordinates the samples are computed in (as in :meth:`_march`).
+        """
+        dev = self.device
+        X, Y, Z = self.shape
+        # skip table whose padding stops a ray: -0.0 (a miss) versus +0.0 (a hit, occupied);
+        # a skip is capped so that a sample never lands beyond the padding, whatever its
+        # direction: indices need no clamp, and truncation equals floor (coordinates > -1)
+        caps = [np.minimum(np.arange(c) + 1, c - np.arange(c)) for c in self.shape]
+        cap = np.minimum(
+            np.minimum(caps[0][:, None, None], caps[1][None, :, None]), caps[2][None, None, :]
+        )
+        stop = np.full((X + 4, Y + 4, Z + 4), -0.0, dtype=np.float32)
+        stop[2:-2, 2:-2, 2:-2] = np.minimum(table, cap)
+        sy, sx = Z + 4, (Y + 4) * (Z + 4)
+        off = sx + sy + 1
+        self._in_strides = (sx, sy)
+        self._in_stop = torch.as_tensor(stop.reshape(-1), device=dev)[off:]
+        # cone gaps with the padding as walls: a cone never leaves the grid
+        gap = padded_gap_table(self.grid.occupied, pad=2, walls=True)
+        self._in_gap = torch.as_tensor(gap.reshape(-1), device=dev)[off:]
+        # rays in tile order (tile row, tile column, row, column): a march tile is one row
+        # of CONE_TILE**2 rays; the image is padded to whole tiles with its last row / column
+        t = CONE_TILE
+        H, W, _ = rays.shape
+        Hp, Wp = -(-H // t) * t, -(-W // t) * t
+        rows = torch.arange(Hp, device=dev).clamp_max(H - 1)
+        cols = torch.arange(Wp, device=dev).clamp_max(W - 1)
+        padded = rays[rows][:, cols]
+        tiled = padded.reshape(Hp // t, t, Wp // t, t, 3).permute(0, 2, 1, 3, 4)
+        self._in_rays = tiled.reshape(-1, 3).float()
+        self._in_tiles = (Hp // t, Wp // t)
+        # cone levels, coarse to fine: a tile's cone goes on from its parent tile's t
+        self._in_cones = []
+        prev = None
+        for size in CONE_LEVELS:
+            axis, chord, pixel_tile = tile_cones(padded, size)
+            inv = 1.0 / (1.0 + chord)
+            parent = None if prev is None else prev[::size, ::size].reshape(-1)
+            self._in_cones.append((axis, inv, -0.01 * inv, -chord * inv, parent))  # see _cones
+            prev = pixel_tile.view(Hp, Wp)
+        self._in_cone_of_tile = prev[::t, ::t].reshape(-1)  # last-level cone of a march tile
         self._work: tuple[torch.Tensor, ...] | None = None
 
     @torch.no_grad()
@@ -181,16 +238,27 @@ class DepthRenderer:
         P = T.shape[0]
         H, W = self.camera.height, self.camera.width
         n = H * W
-        out = torch.full((P * n,), float("nan"), dtype=torch.float64, device=dev)
-        if self.any_occupied:
-            # (P, 3, n) -> (3, P, n): one contiguous row per axis
-            d_world = torch.matmul(T[:, :3, :3].float(), self._rays.T).permute(1, 0, 2)
-            d_world = d_world.contiguous()
+        if not self.any_occupied:
+            out = torch.full((P * n,), float("nan"), dtype=torch.float32, device=dev)
+        else:
             o_world = T[:, :3, 3]
-            out = self._march(o_world, d_world, max_range, T[:, :3, :3].float())
+            R = T[:, :3, :3].float()
+            # +1: the padded tables start one voxel before the grid
+            q0 = ((o_world.float() - self.origin.float()) / self.voxel).T[:, :, None] + 1.0
+            dims = torch.as_tensor(self.shape, device=dev, dtype=torch.float32)[:, None, None]
+            d_world = None
+            if P == 1 and max_range is None and bool(((q0 >= 1.0) & (q0 < dims + 1.0)).all()):
+                out = self._march_inside(q0[:, 0], R)
+            else:
+                d_world = self._world_rays(R)
+                out = self._march(q0, d_world, max_range, R)
+            if subvoxel or z_depth:
+                out = out.double()  # the inside march gives float32 (exact in float64)
             if subvoxel:
                 sel = torch.isfinite(out).nonzero(as_tuple=True)[0]
                 if sel.numel():
+                    if d_world is None:
+                        d_world = self._world_rays(R)
                     os_ = o_world.float()[sel // n]
                     ds = d_world.reshape(3, -1).index_select(1, sel).T
                     out[sel] = self._refine(os_, ds, out[sel])
@@ -198,6 +266,10 @@ class DepthRenderer:
                 out = out * self._rays[:, 2].repeat(P)
         depth = out.to(torch.float32).reshape(P, H, W)
         return depth[0] if single else depth
+
+    def _world_rays(self, R: torch.Tensor) -> torch.Tensor:
+        """(3, P, n) world ray directions for rotations ``R`` (P, 3, 3): a row per axis."""
+        return torch.matmul(R, self._rays.T).permute(1, 0, 2).contiguous()
 
     def _cone_start(self, q0: torch.Tensor, T_rot: torch.Tensor) -> torch.Tensor:
         """First sample each tile's rays must test: float32 (P, T) ``floor(t) + 1``.
@@ -241,12 +313,13 @@ class DepthRenderer:
         return t.floor_().add_(1.0)
 
     def _march(
-        self, o: torch.Tensor, d: torch.Tensor, max_range: float | None, T_rot: torch.Tensor
+        self, q0: torch.Tensor, d: torch.Tensor, max_range: float | None, T_rot: torch.Tensor
     ) -> torch.Tensor:
         """First occupied sample ``t_k = k v`` of each ray; NaN where none.
 
-        ``o`` (P, 3) pose origins, ``d`` (3, P, n) unit world directions; returns (P * n,)
-        float64. Works in voxel units: sample k of a ray is at grid coordinate ``q0 + k d``.
+        ``q0`` (3, P, 1) camera centres in padded voxel coordinates (grid voxel ``i`` spans
+        ``[i + 1, i + 2)``), ``d`` (3, P, n) unit world directions; returns (P * n,) float64.
+        Works in voxel units: sample k of a ray is at padded coordinate ``q0 + k d``.
         The ray state is kept as rows of one (8, m) tensor (contiguous rows vectorize; one
         gather compacts it) and every per-sample op writes into preallocated buffers.
         """
@@ -255,12 +328,8 @@ class DepthRenderer:
         _, Y, Z = self.shape
         P, n = d.shape[1], d.shape[2]
         N = P * n
-        # +1: the padded skip table starts one voxel before the grid
-        q0 = ((o.float() - self.origin.float()) / v).T[:, :, None] + 1.0  # (3, P, 1)
         dims = torch.as_tensor(self.shape, device=dev, dtype=torch.float32)[:, None, None]
         k_cone = self._cone_start(q0, T_rot).index_select(1, self._pixel_tile)
-        if P == 1 and max_range is None and bool(((q0 >= 1.0) & (q0 < dims + 1.0)).all()):
-            return self._march_inside(q0[:, 0, 0], d[:, 0], k_cone[0])
         state = torch.empty((8, P, n), dtype=torch.float32, device=dev)
         state[0:3] = q0
         state[3:6] = d
@@ -328,62 +397,129 @@ class DepthRenderer:
                 active = keep if active is None else active[keep]
                 state = state.index_select(1, keep)
 
-    def _march_inside(self, q0: torch.Tensor, d: torch.Tensor, k0: torch.Tensor) -> torch.Tensor:
-        """:meth:`_march` for one camera inside the grid (no range limit): no slab test.
+    def _cones(self, q: torch.Tensor, R: torch.Tensor) -> torch.Tensor:
+        """First sample each march tile's rays must test (camera inside the grid): float32
+        (T,) ``floor(t) + 1``, by the cone marching of :meth:`_cone_start`.
 
-        A ray starts inside the grid and cannot come back once out, so a sample's voxel
-        is clamped into the padded table, whose border voxels (skip 0, not occupied) stop
-        the ray as a miss. ``q0`` (3,) padded voxel coordinates of the camera, ``d`` (3, n)
-        unit directions, ``k0`` (n,) first sample to test.
+        The levels of ``CONE_LEVELS`` march in turn, each tile from its parent tile's ``t``
+        (its rays are among the parent's, so their samples up to that ``t`` are proven free).
+        The gap table's walls keep every cone point inside the grid: no clamp is needed, and
+        truncation to int32 is the floor.
+        """
+        sx, sy = self._in_strides
+        t = torch.zeros(1, dtype=torch.float32, device=self.device)
+        for axis_c, inv, c0, mc, parent in self._in_cones:
+            t = t.expand(len(inv)).clone() if parent is None else t.index_select(0, parent)
+            axis = torch.matmul(R, axis_c.T)[0]  # (3, nt) world
+            pos = torch.empty_like(axis)
+            ijk = pos.view(torch.int32)  # converted in place
+            gap, step = torch.empty_like(t), torch.empty_like(t)
+            for it in range(CONE_ITERATIONS):
+                ijk.copy_(torch.addcmul(q, axis, t, out=pos))
+                ix = ijk[2].add_(ijk[1], alpha=sy).add_(ijk[0], alpha=sx)
+                torch.index_select(self._in_gap, 0, ix, out=gap)
+                # step = (gap - 0.01 - t * chord) / (1 + chord), see _cone_start
+                torch.addcmul(c0, t, mc, out=step).addcmul_(gap, inv)
+                torch.nn.functional.threshold_(step, CONE_STALL, 0.0)  # a stalled cone stops
+                t.add_(step)
+                if it % CONE_CHECK == CONE_CHECK - 1 and not float(step.max()) > 0.0:
+                    break
+        return t.floor_().add_(1.0).index_select(0, self._in_cone_of_tile)
+
+    def _march_inside(self, q0: torch.Tensor, R: torch.Tensor) -> torch.Tensor:
+        """:meth:`_march` for one camera inside the grid (no range limit); (n,) float32.
+
+        ``q0`` (3, 1) padded voxel coordinates of the camera, ``R`` (1, 3, 3) its rotation.
+        Rays march in tiles of ``CONE_TILE x CONE_TILE`` pixels (one row of the state per
+        tile) from their tile's cone start. A ray cannot come back into the grid once out,
+        so the skip table's padding (skip -0.0) stops it as a miss, as an occupied voxel
+        (skip +0.0) stops it as a hit: a stopped ray keeps stepping in place. A tile is done
+        when all its rays stopped; once a quarter of the tiles are done, the others are
+        compacted (a tile's rays finish after similar numbers of steps: few wasted steps,
+        and the compaction selects tiles, 16 times fewer than rays).
         """
         dev = self.device
         v = self.voxel
-        X, Y, Z = self.shape
-        n = d.shape[1]
-        qx, qy, qz = (float(c) for c in q0)
-        top = (X + 1.0, Y + 1.0, Z + 1.0)
-        # flat index of voxel (i, j, k) = (i, j, k) . strides: one (1, 3) x (3, m) product
-        # (exact: integers below 2^24)
-        strides = torch.tensor([[float((Y + 2) * (Z + 2)), float(Z + 2), 1.0]], device=dev)
-        skip, occ = self._skip_stop, self._occ_padded
-        kk = k0  # advanced in place
+        sx, sy = self._in_strides
+        stop = self._in_stop
+        qx, qy, qz = (float(c) for c in q0[:, 0])
+        per = CONE_TILE * CONE_TILE
+        n = self._in_rays.shape[0]
+        nt = n // per
         # work buffers, kept for the next image (fresh ones would fault in every page)
         if self._work is None or self._work[0].numel() != n:
             f32 = torch.float32
             self._work = (
-                torch.empty(n, dtype=f32, device=dev),  # per ray: its final sample, NaN = miss
+                torch.empty(n, dtype=f32, device=dev),  # per ray: its depth, negative = miss
                 torch.empty(3 * n, dtype=f32, device=dev),
                 torch.empty(n, dtype=f32, device=dev),
-                torch.empty(n, dtype=f32, device=dev),
-                torch.empty(n, dtype=torch.int32, device=dev),
+                torch.empty(4 * n, dtype=f32, device=dev),  # state, two buffers
+                torch.empty(4 * n, dtype=f32, device=dev),
+                torch.ones(per, dtype=f32, device=dev),
             )
-        k_hit, buf, flat, sk, idx = self._work
-        active = None
+        k_hit, buf, sk, st_a, st_b, ones = self._work
+        # state rows: dx, dy, dz, k; (4, tiles, per)
+        state = st_a.view(4, nt, per)
+        # world directions (same values as _world_rays: the product is per ray), then k
+        torch.matmul(R[0], self._in_rays.T, out=st_a[: 3 * n].view(3, n))
+        state[3] = self._cones(q0, R)[:, None]
+        spare = st_b
+        tiles = None  # state tile -> image tile; None: all tiles, in order
+
+        def finish(state: torch.Tensor, tiles: torch.Tensor | None, sel: torch.Tensor | None):
+            """Depth ``k v`` (negative for a miss) of the rays of state tiles ``sel`` (None:
+            all) into ``k_hit``."""
+            mt = state.shape[1]
+            kk, s = state[3], sk[: mt * per].view(mt, per)
+            if sel is not None:
+                kk, s = kk.index_select(0, sel), s.index_select(0, sel)
+            res = torch.mul(kk, v).copysign_(s)
+            if tiles is not None:
+                sel = tiles if sel is None else tiles.index_select(0, sel)
+            if sel is None:
+                k_hit.view(nt, per).copy_(res)
+            else:
+                k_hit.view(nt, per).index_copy_(0, sel, res)
+
+        steps = 2  # few rays stop at their first sample: two steps before the first check
         while True:
-            m = kk.shape[0]
-            b3, fl, ix, s = buf[: 3 * m].view(3, m), flat[:m], idx[:m], sk[:m]
-            for _ in range(2):
-                torch.mul(d, kk, out=b3)
-                for j, q in enumerate((qx, qy, qz)):  # scalar ops: fastest on CPU
-                    b3[j].add_(q).floor_().clamp_(0.0, top[j])
-                torch.matmul(strides, b3, out=fl[None])
-                ix.copy_(fl)
-                torch.index_select(skip, 0, ix, out=s)
+            mt = state.shape[1]
+            m = mt * per
+            rows = state.view(4, m)
+            dx, dy, dz, kk = rows[0], rows[1], rows[2], rows[3]
+            b3, s = buf[: 3 * m].view(3, m), sk[:m]
+            i3 = b3.view(torch.int32)  # converted in place: less memory to stream
+            for _ in range(steps):
+                torch.mul(dx, kk, out=b3[0]).add_(qx)  # the float ops of _march
+                torch.mul(dy, kk, out=b3[1]).add_(qy)
+                torch.mul(dz, kk, out=b3[2]).add_(qz)
+                i3.copy_(b3)  # truncation: floor for coordinates > -1 (the skip cap)
+                ix = i3[2].add_(i3[1], alpha=sy).add_(i3[0], alpha=sx)
+                torch.index_select(stop, 0, ix, out=s)
                 kk.add_(s)
-            done = s == 0  # an occupied voxel (a hit) or the border (a miss): k stays put
-            n_done = int(done.count_nonzero())
-            if 2 * n_done >= m or n_done == m:
-                res = kk.masked_fill(~occ.index_select(0, ix), float("nan"))
-                if active is None:
-                    k_hit.copy_(res)
-                else:
-                    k_hit.index_copy_(0, active, res)
-                keep = (~done).nonzero(as_tuple=True)[0]
-                if keep.numel() == 0:
-                    return (k_hit * v).double()
-                active = keep if active is None else active.index_select(0, keep)
-                d = d.index_select(1, keep)
-                kk = kk.index_select(0, keep)
+            steps = MARCH_STEPS
+            # skips are >= 0: a tile's sum is 0 exactly when all its rays have stopped
+            busy = torch.mv(s.view(mt, per), ones)
+            n_busy = int(busy.count_nonzero())
+            if n_busy == 0:
+                finish(state, tiles, None)
+                break
+            # compact once enough tiles are done (not at the tail, where a step costs little)
+            if mt - n_busy < COMPACT * mt or mt < COMPACT_MIN_TILES:
+                continue
+            finish(state, tiles, (busy == 0.0).nonzero(as_tuple=True)[0])
+            keep = busy.nonzero(as_tuple=True)[0]
+            tiles = keep if tiles is None else tiles.index_select(0, keep)
+            nxt = spare[: 4 * len(keep) * per].view(4, len(keep), per)
+            torch.index_select(state, 1, keep, out=nxt)
+            spare = st_b if nxt.data_ptr() == st_a.data_ptr() else st_a
+            state = nxt
+        # a miss (negative) -> NaN, then back to pixel order
+        th, tw = self._in_tiles
+        depth = torch.nn.functional.threshold(k_hit, 0.0, float("nan"))
+        img = depth.view(th, tw, CONE_TILE, CONE_TILE).permute(0, 2, 1, 3)
+        img = img.reshape(th * CONE_TILE, tw * CONE_TILE)[: self.camera.height, : self.camera.width]
+        return img.reshape(-1)
 
     def _refine(self, os_: torch.Tensor, ds: torch.Tensor, t1: torch.Tensor) -> torch.Tensor:
         """Sub-voxel depth: the first point of ``(t_k - v, t_k]`` inside an occupied voxel.
