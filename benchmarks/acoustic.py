@@ -9,7 +9,7 @@ process).
 Besides wall-clock frames/s it prints frames per CPU-second of this process, which stays
 meaningful when other jobs share the machine.
 
-    python benchmarks/acoustic.py [--data PATH] [--max-frames N] [--quick]
+    python benchmarks/acoustic.py [--data PATH] [--max-frames N] [--quick] [--render-only]
 """
 
 from __future__ import annotations
@@ -57,6 +57,9 @@ def main() -> None:
     ap.add_argument(
         "--quick", action="store_true", help="at most 200 frames per setting (40 / 10 at 1 cm)"
     )
+    ap.add_argument(
+        "--render-only", action="store_true", help="skip the carving benchmarks (renders only)"
+    )
     args = ap.parse_args()
 
     t0 = time.perf_counter()
@@ -69,7 +72,7 @@ def main() -> None:
     devices = ["cpu"] + (["cuda"] if torch.cuda.is_available() else [])
     rows = []
     grid5 = None
-    for device in devices:
+    for device in devices if not args.render_only else []:
         for threads in [1, 2] if device == "cpu" else [None]:
             if threads:
                 torch.set_num_threads(threads)

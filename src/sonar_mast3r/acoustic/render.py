@@ -16,6 +16,7 @@ skipped without passing any occupied voxel (empty-space skipping on the same sam
 
 from __future__ import annotations
 
+import functools
 import math
 
 import numpy as np
@@ -155,16 +156,27 @@ class DepthRenderer:
         self.origin = torch.as_tensor(np.asarray(grid.origin, dtype=np.float64), device=dev)
         table = box_skip_table(grid.occupied)
         self._skip = torch.as_tensor(table.reshape(-1), device=dev)
-        # one free voxel (skip 1) around the grid so clamped sample indices need no test
-        padded = np.pad(table, 1, constant_values=1).astype(np.float32)
-        self._skip_padded = torch.as_tensor(padded.reshape(-1), device=dev)
         rays = camera.rays(dev, torch.float64)
         self._rays = rays.reshape(-1, 3).float()  # (HW, 3) unit
         self.any_occupied = bool(np.asarray(grid.occupied).any())
-        # cone pre-pass: a cone per tile of pixels proves a start sample for all its rays
-        self._gap_padded = torch.as_tensor(padded_gap_table(grid.occupied).reshape(-1), device=dev)
-        self._cone_axis, self._cone_chord, self._pixel_tile = tile_cones(rays, CONE_TILE)
         self._setup_inside(table, rays)
+
+    @functools.cached_property
+    def _general(self) -> tuple[torch.Tensor, ...]:
+        """Tables of :meth:`_march` (built on its first use): the skip table padded by one
+        free voxel (skip 1; clamped sample indices need no test), the padded gap table and
+        the tile cones of the pre-pass (a cone per tile of pixels proves a start sample for
+        all its rays)."""
+        dev = self.device
+        table = self._skip.view(self.shape).cpu().numpy()
+        padded = np.pad(table, 1, constant_values=1).astype(np.float32)
+        gap = padded_gap_table(self.grid.occupied)
+        rays = self.camera.rays(dev, torch.float64)
+        return (
+            torch.as_tensor(padded.reshape(-1), device=dev),
+            torch.as_tensor(gap.reshape(-1), device=dev),
+            *tile_cones(rays, CONE_TILE),
+        )
 
     def _setup_inside(self, table: np.ndarray, rays: torch.Tensor) -> None:
         """Tables and tile-ordered rays of :meth:`_march_inside` (one camera inside the grid).
@@ -283,8 +295,8 @@ class DepthRenderer:
         dev = self.device
         _, Y, Z = self.shape
         sy, sx = float(Z + 2), float((Y + 2) * (Z + 2))
-        axis = torch.matmul(T_rot, self._cone_axis.T).permute(1, 0, 2).contiguous()  # (3,P,T)
-        chord = self._cone_chord
+        _, gap_padded, cone_axis, chord, _ = self._general
+        axis = torch.matmul(T_rot, cone_axis.T).permute(1, 0, 2).contiguous()  # (3,P,T)
         inv = 1.0 / (1.0 + chord)
         hi = tuple(float(c) + 1.0 for c in self.shape)  # last padded voxel per axis
         P, nt = axis.shape[1], axis.shape[2]
@@ -303,7 +315,7 @@ class DepthRenderer:
             torch.addcmul(q0[2], axis[2], t, out=b0).clamp_(0.0, hi[2]).floor_()
             fl.add_(b0)
             ix.copy_(fl)
-            torch.index_select(self._gap_padded, 0, ix.reshape(-1), out=step.reshape(-1))
+            torch.index_select(gap_padded, 0, ix.reshape(-1), out=step.reshape(-1))
             # 0.01 voxel margin for float32 positions
             step.sub_(0.01).addcmul_(t, chord, value=-1.0).mul_(inv)
             step.masked_fill_(step < 0.5, 0.0)  # a stalled cone stays where it is
@@ -329,7 +341,8 @@ class DepthRenderer:
         P, n = d.shape[1], d.shape[2]
         N = P * n
         dims = torch.as_tensor(self.shape, device=dev, dtype=torch.float32)[:, None, None]
-        k_cone = self._cone_start(q0, T_rot).index_select(1, self._pixel_tile)
+        skip, *_, pixel_tile = self._general
+        k_cone = self._cone_start(q0, T_rot).index_select(1, pixel_tile)
         state = torch.empty((8, P, n), dtype=torch.float32, device=dev)
         state[0:3] = q0
         state[3:6] = d
@@ -354,7 +367,6 @@ class DepthRenderer:
                 return t_hit
             state = state.index_select(1, active)
         sy, sx = float(Z + 2), float((Y + 2) * (Z + 2))
-        skip = self._skip_padded
         state[7] += 1.0  # row 7 from here on: k_stop = k_end + 1
         m0 = state.shape[1]
         buf = torch.empty(m0, dtype=torch.float32, device=dev)
