@@ -12,6 +12,8 @@ surface).
 The result equals brute-force sampling of every ``t_k``, but runs in a few vectorized
 iterations: a distance transform of the free space says, per voxel, how many samples may be
 skipped without passing any occupied voxel (empty-space skipping on the same sample lattice).
+Cones around tiles of pixels first prove a common free start for their rays. With one camera
+inside the grid (the usual case) the rays march in 4x4-pixel tiles, compacted by tiles.
 """
 
 from __future__ import annotations
@@ -497,17 +499,18 @@ class DepthRenderer:
         while True:
             mt = state.shape[1]
             m = mt * per
-            rows = state.view(4, m)
-            dx, dy, dz, kk = rows[0], rows[1], rows[2], rows[3]
+            dx, dy, dz, kk = state.view(4, m).unbind(0)
             b3, s = buf[: 3 * m].view(3, m), sk[:m]
+            bx, by, bz = b3.unbind(0)
             i3 = b3.view(torch.int32)  # converted in place: less memory to stream
+            ix, iy, iz = i3.unbind(0)
             for _ in range(steps):
-                torch.mul(dx, kk, out=b3[0]).add_(qx)  # the float ops of _march
-                torch.mul(dy, kk, out=b3[1]).add_(qy)
-                torch.mul(dz, kk, out=b3[2]).add_(qz)
+                torch.mul(dx, kk, out=bx).add_(qx)  # the float ops of _march
+                torch.mul(dy, kk, out=by).add_(qy)
+                torch.mul(dz, kk, out=bz).add_(qz)
                 i3.copy_(b3)  # truncation: floor for coordinates > -1 (the skip cap)
-                ix = i3[2].add_(i3[1], alpha=sy).add_(i3[0], alpha=sx)
-                torch.index_select(stop, 0, ix, out=s)
+                flat = iz.add_(iy, alpha=sy).add_(ix, alpha=sx)
+                torch.index_select(stop, 0, flat, out=s)
                 kk.add_(s)
             steps = MARCH_STEPS
             # skips are >= 0: a tile's sum is 0 exactly when all its rays have stopped
@@ -528,8 +531,8 @@ class DepthRenderer:
             state = nxt
         # a miss (negative) -> NaN, then back to pixel order
         th, tw = self._in_tiles
-        depth = torch.nn.functional.threshold(k_hit, 0.0, float("nan"))
-        img = depth.view(th, tw, CONE_TILE, CONE_TILE).permute(0, 2, 1, 3)
+        torch.nn.functional.threshold_(k_hit, 0.0, float("nan"))
+        img = k_hit.view(th, tw, CONE_TILE, CONE_TILE).permute(0, 2, 1, 3)
         img = img.reshape(th * CONE_TILE, tw * CONE_TILE)[: self.camera.height, : self.camera.width]
         return img.reshape(-1)
 
