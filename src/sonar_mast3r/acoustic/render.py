@@ -456,7 +456,6 @@ class DepthRenderer:
         v = self.voxel
         sx, sy = self._in_strides
         stop = self._in_stop
-        qx, qy, qz = (float(c) for c in q0[:, 0])
         per = CONE_TILE * CONE_TILE
         n = self._in_rays.shape[0]
         nt = n // per
@@ -499,15 +498,13 @@ class DepthRenderer:
         while True:
             mt = state.shape[1]
             m = mt * per
-            dx, dy, dz, kk = state.view(4, m).unbind(0)
+            rows = state.view(4, m)
+            d3, kk = rows[:3], rows[3]
             b3, s = buf[: 3 * m].view(3, m), sk[:m]
-            bx, by, bz = b3.unbind(0)
             i3 = b3.view(torch.int32)  # converted in place: less memory to stream
             ix, iy, iz = i3.unbind(0)
             for _ in range(steps):
-                torch.mul(dx, kk, out=bx).add_(qx)  # the float ops of _march
-                torch.mul(dy, kk, out=by).add_(qy)
-                torch.mul(dz, kk, out=bz).add_(qz)
+                torch.mul(d3, kk, out=b3).add_(q0)  # the float ops of _march
                 i3.copy_(b3)  # truncation: floor for coordinates > -1 (the skip cap)
                 flat = iz.add_(iy, alpha=sy).add_(ix, alpha=sx)
                 torch.index_select(stop, 0, flat, out=s)
