@@ -397,13 +397,21 @@ class ExactCarver:
                 kp, fp = self._classify(c[..., 0], c[..., 1], c[..., 2], self.sub_radius)
                 cls = torch.where(fp, 2, torch.where(kp, 1, 0)).to(torch.uint8)
                 seen.index_add_(1, blk[part], (cls > 0).T.to(torch.int32))
+                seen.index_add_(1, blk[inside], ones.expand(n_sub, n_pairs - n_part))
+                # an octant's inside pairs (straddling or not) stay in frame-major order: the
+                # chunks hold the same voxels in the same places as they always did, since
+                # torch's vectorized atan2 rounds a tensor's last few elements differently
+                by_frame = torch.argsort(fr * nblocks + blk)
+                is_in = torch.ones((n_pairs, n_sub), dtype=torch.bool, device=dev)
+                is_in[part] = cls == 2
+                is_in = is_in[by_frame]
                 groups = [
-                    {kind: [(cls[:, t] == kind).nonzero(as_tuple=True)[0]] for kind in (1, 2)}
+                    {
+                        1: [(cls[:, t] == 1).nonzero(as_tuple=True)[0]],
+                        2: [by_frame[is_in[:, t].nonzero(as_tuple=True)[0]]],
+                    }
                     for t in range(n_sub)
                 ]
-                for g in groups:
-                    g[2].append(inside)
-                seen.index_add_(1, blk[inside], ones.expand(n_sub, n_pairs - n_part))
             else:
                 seen.index_add_(1, blk, ones.expand(1, n_pairs))
             # a frame's returns are bit fr % 8 of the bytes at column offset (fr // 8) * Nc
