@@ -14,17 +14,21 @@ Per batch of frames:
 2. the grid is cut into cubic blocks; a conservative test of each block's bounding ball
    against the frustum keeps the few blocks a frame can touch; blocks entirely inside skip
    the per-voxel tests of step 3, and straddling blocks of even edge >= 4 are split into 8
-   sub-blocks tested the same way;
+   sub-blocks tested the same way. The kept (frame, block) pairs come grouped, straddling
+   ones first, so that each kind is processed as contiguous slices;
 3. for every voxel of a kept (sub-)block, its centre in the sonar frame ``s = R^T (c - t)`` is
    an affine function of the voxel index (one broadcast add per axis); the centre is in the
    frustum when ``r_min <= |s| < r_max``, ``|atan2(s_y, s_x)| <= fov / 2`` and
    ``|elevation| <= aperture / 2``; it then reads its frame's bit at range bin
-   ``floor(|s| / dr)`` and beam ``floor((azimuth + fov / 2) / dtheta)``;
+   ``floor(|s| / dr)`` and beam ``floor((azimuth + fov / 2) / dtheta)`` (voxels outside
+   read a clamped entry and are masked off);
 4. ``occ`` and the voxels a kept sub-block's frame missed are accumulated per block with
    ``index_add_``; ``obs`` = frames that kept the sub-block - missed.
 
 Voxel arithmetic is float32 torch on the configured device (poses and block centres in
-float64).
+float64). The counts are reproducible to the bit: the lattice arithmetic is fixed, and each
+chunk of step 3 holds the same voxels in the same order whatever the grouping (torch's
+vectorized atan2 rounds the last few elements of a tensor differently from the others).
 """
 
 from __future__ import annotations
