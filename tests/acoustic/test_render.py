@@ -253,3 +253,14 @@ def test_inside_march_settings_agree(monkeypatch, settings, cam_pos):
         general = r.render(T, max_range=100.0).numpy()
         assert 0.05 < np.isfinite(fast).mean() < 0.95
         np.testing.assert_array_equal(fast, general)
+
+
+def test_inside_render_returns_fresh_images():
+    """The inside march reuses its work buffers: a returned image must not be one of them."""
+    grid, _ = plane_grid()
+    r = DepthRenderer(grid, PinholeCamera(4, 3, 3.0, 3.0, 1.5, 1.0))  # a single march tile
+    first = r.render(looking_down(0.5))
+    kept = first.clone()
+    second = r.render(looking_down(0.7))
+    assert not torch.equal(second, kept)
+    assert torch.equal(first, kept)

@@ -448,9 +448,9 @@ class DepthRenderer:
         tile) from their tile's cone start. A ray cannot come back into the grid once out,
         so the skip table's padding (skip -0.0) stops it as a miss, as an occupied voxel
         (skip +0.0) stops it as a hit: a stopped ray keeps stepping in place. A tile is done
-        when all its rays stopped; once a quarter of the tiles are done, the others are
-        compacted (a tile's rays finish after similar numbers of steps: few wasted steps,
-        and the compaction selects tiles, 16 times fewer than rays).
+        when all its rays stopped; once a fraction ``COMPACT`` of the tiles is done, the
+        others are compacted (a tile's rays finish after similar numbers of steps: few
+        wasted steps, and the compaction selects tiles, 16 times fewer than rays).
         """
         dev = self.device
         v = self.voxel
@@ -473,7 +473,7 @@ class DepthRenderer:
         k_hit, buf, sk, st_a, st_b, ones = self._work
         # state rows: dx, dy, dz, k; (4, tiles, per)
         state = st_a.view(4, nt, per)
-        # world directions (same values as _world_rays: the product is per ray), then k
+        # world directions (bit for bit those of _world_rays: each ray's product is its own)
         torch.matmul(R[0], self._in_rays.T, out=st_a[: 3 * n].view(3, n))
         state[3] = self._cones(q0, R)[:, None]
         spare = st_b
@@ -529,9 +529,11 @@ class DepthRenderer:
         # a miss (negative) -> NaN, then back to pixel order
         th, tw = self._in_tiles
         torch.nn.functional.threshold_(k_hit, 0.0, float("nan"))
-        img = k_hit.view(th, tw, CONE_TILE, CONE_TILE).permute(0, 2, 1, 3)
-        img = img.reshape(th * CONE_TILE, tw * CONE_TILE)[: self.camera.height, : self.camera.width]
-        return img.reshape(-1)
+        img = torch.empty((th * CONE_TILE, tw * CONE_TILE), dtype=torch.float32, device=dev)
+        img.view(th, CONE_TILE, tw, CONE_TILE).copy_(
+            k_hit.view(th, tw, CONE_TILE, CONE_TILE).permute(0, 2, 1, 3)
+        )
+        return img[: self.camera.height, : self.camera.width].reshape(-1)
 
     def _refine(self, os_: torch.Tensor, ds: torch.Tensor, t1: torch.Tensor) -> torch.Tensor:
         """Sub-voxel depth: the first point of ``(t_k - v, t_k]`` inside an occupied voxel.
