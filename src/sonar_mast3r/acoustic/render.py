@@ -37,6 +37,9 @@ CONE_ITERATIONS = 24
 #: Tile sides (pixels) of the cone levels of the camera-inside pre-pass, coarse to fine;
 #: each a multiple of the next, the last a multiple of CONE_TILE.
 CONE_LEVELS = (16,)
+#: Cone steps per level of the camera-inside pre-pass, at most (on the tank recording,
+#: more steps do not bring the rays' start samples closer).
+CONE_LEVEL_ITERATIONS = 16
 #: A cone whose step falls to this many voxels stops (camera-inside pre-pass).
 CONE_STALL = 0.5
 #: Cone steps between the checks whether any cone still advances.
@@ -428,7 +431,7 @@ class DepthRenderer:
             pos = torch.empty_like(axis)
             ijk = pos.view(torch.int32)  # converted in place
             gap, step = torch.empty_like(t), torch.empty_like(t)
-            for it in range(CONE_ITERATIONS):
+            for it in range(CONE_LEVEL_ITERATIONS):
                 ijk.copy_(torch.addcmul(q, axis, t, out=pos))
                 ix = ijk[2].add_(ijk[1], alpha=sy).add_(ijk[0], alpha=sx)
                 torch.index_select(self._in_gap, 0, ix, out=gap)
