@@ -468,14 +468,13 @@ class DepthRenderer:
             self._work = (
                 torch.empty(n, dtype=f32, device=dev),  # per ray: its depth, negative = miss
                 torch.empty(3 * n, dtype=f32, device=dev),
-                torch.empty(n, dtype=f32, device=dev),
-                torch.empty(4 * n, dtype=f32, device=dev),  # state, two buffers
-                torch.empty(4 * n, dtype=f32, device=dev),
+                torch.empty(5 * n, dtype=f32, device=dev),  # state, two buffers
+                torch.empty(5 * n, dtype=f32, device=dev),
                 torch.ones(per, dtype=f32, device=dev),
             )
-        k_hit, buf, sk, st_a, st_b, ones = self._work
-        # state rows: dx, dy, dz, k; (4, tiles, per)
-        state = st_a.view(4, nt, per)
+        k_hit, buf, st_a, st_b, ones = self._work
+        # state rows: dx, dy, dz, k, and the skip at the last sample; (5, tiles, per)
+        state = st_a.view(5, nt, per)
         # world directions (bit for bit those of _world_rays: each ray's product is its own)
         torch.matmul(R[0], self._in_rays.T, out=st_a[: 3 * n].view(3, n))
         state[3] = self._cones(q0, R)[:, None]
@@ -485,11 +484,10 @@ class DepthRenderer:
         def finish(state: torch.Tensor, tiles: torch.Tensor | None, sel: torch.Tensor | None):
             """Depth ``k v`` (negative for a miss) of the rays of state tiles ``sel`` (None:
             all) into ``k_hit``."""
-            mt = state.shape[1]
-            kk, s = state[3], sk[: mt * per].view(mt, per)
-            if sel is not None:
-                kk, s = kk.index_select(0, sel), s.index_select(0, sel)
-            res = torch.mul(kk, v).copysign_(s)
+            ks = state[3:5] if sel is None else state[3:5].index_select(1, sel)
+            res = torch.mul(ks[0], v)
+            # a stopped ray's skip is +0.0 (hit) or -0.0 (miss): its sign bit goes to k v
+            res.view(torch.int32).bitwise_or_(ks[1].view(torch.int32))
             if tiles is not None:
                 sel = tiles if sel is None else tiles.index_select(0, sel)
             if sel is None:
@@ -501,9 +499,9 @@ class DepthRenderer:
         while True:
             mt = state.shape[1]
             m = mt * per
-            rows = state.view(4, m)
-            d3, kk = rows[:3], rows[3]
-            b3, s = buf[: 3 * m].view(3, m), sk[:m]
+            rows = state.view(5, m)
+            d3, kk, s = rows[:3], rows[3], rows[4]
+            b3 = buf[: 3 * m].view(3, m)
             i3 = b3.view(torch.int32)  # converted in place: less memory to stream
             ix, iy, iz = i3.unbind(0)
             for _ in range(steps):
@@ -525,8 +523,8 @@ class DepthRenderer:
             finish(state, tiles, (busy == 0.0).nonzero(as_tuple=True)[0])
             keep = busy.nonzero(as_tuple=True)[0]
             tiles = keep if tiles is None else tiles.index_select(0, keep)
-            nxt = spare[: 4 * len(keep) * per].view(4, len(keep), per)
-            torch.index_select(state, 1, keep, out=nxt)
+            nxt = spare[: 5 * len(keep) * per].view(5, len(keep), per)
+            torch.index_select(state[:4], 1, keep, out=nxt[:4])  # the skips get rewritten
             spare = st_b if nxt.data_ptr() == st_a.data_ptr() else st_a
             state = nxt
         # a miss (negative) -> NaN, then back to pixel order
