@@ -100,8 +100,50 @@ def test_cli_run_matches_streaming_api(on_disk, tmp_path, monkeypatch) -> None:
     pts, cols, _ = pipe.point_cloud()
     pts_cli, cols_cli = read_ply_points(out / "reconstruction.ply")
     assert len(pts) > 500
-    np.testing.assert_array_equal(pts, pts_cli)
-    np.testing.assert_array_equal(cols, cols_cli)
+    # the CLI's map: the optical points, then the acoustic surface where the camera saw nothing
+    np.testing.assert_array_equal(pts, pts_cli[: len(pts)])
+    np.testing.assert_array_equal(cols, cols_cli[: len(pts)])
+    fill = pts_cli[len(pts) :]
+    fb = run["fallback"]
+    if len(fill):
+        assert fb["mode"] == "fill" and fb["points"] == len(fill)
+        from scipy.spatial import cKDTree
+
+        assert cKDTree(pts).query(fill)[0].min() > cfg.fallback.fill_distance
+    else:
+        assert fb is None
+    assert run["totals"]["points"] == len(pts_cli) and run["totals"]["optical_points"] == len(pts)
+
+
+def test_acoustic_fill_adds_only_what_the_camera_did_not_see(tmp_path):
+    """fill_distance: acoustic surface points near the optical map are left out; all of them
+    come back when the optical map misses a region, none when fill is off."""
+    from sonar_mast3r.cli.run import acoustic_fallback
+    from sonar_mast3r.eval.baselines import grid_surface_points
+    from sonar_mast3r.fusion.config import FusionConfig
+
+    ds = synthetic_dataset(4, path_length=0.2)
+    grid = analytic_grid()
+    surf = grid_surface_points(grid, 0.01)
+    cfg = FusionConfig()
+    cfg.fallback.fill_distance = 0.05
+    # the optical map covers the half x < median of the acoustic surface (plus 1 mm noise)
+    half = surf[surf[:, 0] < np.median(surf[:, 0])]
+    optical = half + np.random.default_rng(0).normal(0, 0.001, half.shape)
+    cloud = (optical, np.zeros_like(optical, dtype=np.uint8), None)
+    got = acoustic_fallback(cloud, None, grid, ds, cfg)
+    assert got.mode == "fill" and got.colors.shape == got.points.shape
+    from scipy.spatial import cKDTree
+
+    d = cKDTree(optical).query(got.points)[0]
+    assert d.min() > 0.05
+    # every acoustic point farther than 5 cm from the optical half is there
+    far = cKDTree(optical).query(surf)[0] > 0.05
+    assert len(got.points) == far.sum() > 0
+    cfg.fallback.fill_distance = None
+    assert acoustic_fallback(cloud, None, grid, ds, cfg) is None
+    cfg.fallback.mode = "none"
+    assert acoustic_fallback(cloud, None, grid, ds, cfg) is None
 
 
 def load_grid(d):

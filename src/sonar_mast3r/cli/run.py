@@ -111,32 +111,51 @@ def execute(
         "speed": speed,
     }
     cloud = pipe.point_cloud()
-    fallback = acoustic_fallback(len(cloud[0]), pipe, grid, ds, cfg)
+    fallback = acoustic_fallback(cloud, pipe, grid, ds, cfg)
     paths = write_outputs(out, pipe, extra=extra, wall_s=wall, cloud=cloud, fallback=fallback)
     if observer is not None:
         observer.close()
     return json.loads(paths["run.json"].read_text())
 
 
-def acoustic_fallback(n: int, pipe, grid, ds, cfg):
-    """``(points, colours, reason)`` of the acoustic model when the optical map (``n`` points)
-    is (nearly) empty and ``cfg.fallback.mode == "acoustic"``, else None (paper: optics fail
-    > 12 NTU)."""
+def acoustic_fallback(cloud, pipe, grid, ds, cfg):
+    """The acoustic points to write into the map (``cfg.fallback.mode == "acoustic"``), or
+    None: the whole acoustic model when the optical map ``cloud`` (``pipe.point_cloud()``) is
+    (nearly) empty (paper: the optics fail > 12 NTU), else its surface points farther than
+    ``fill_distance`` from every optical point (what the camera did not see)."""
     import numpy as np
 
+    from sonar_mast3r.fusion.outputs import AcousticPoints
+
     fb = cfg.fallback
-    if fb.mode != "acoustic":
+    if fb.mode != "acoustic" or grid is None or not grid.occupied.any():
         return None
-    if n >= fb.min_points or grid is None or not grid.occupied.any():
+    optical = np.asarray(cloud[0])
+    n = len(optical)
+    fill = n >= fb.min_points
+    if fill and fb.fill_distance is None:
         return None
+    from scipy.spatial import cKDTree
+
     from sonar_mast3r.eval.baselines import AcousticOnlyConfig, grid_surface_points, project_colors
 
     pts = grid_surface_points(grid, fb.surface_spacing)
+    if fill:
+        d = cKDTree(optical).query(pts, distance_upper_bound=fb.fill_distance, workers=-1)[0]
+        pts = pts[d > fb.fill_distance]
+        if len(pts) == 0:
+            return None
     ac = AcousticOnlyConfig(surface_spacing=fb.surface_spacing)
     cols, _ = project_colors(pts, ds.optical, ac, occluder_radius=grid.voxel_size)
+    if fill:
+        reason = (
+            f"{len(pts)} acoustic surface points farther than {fb.fill_distance:g} m from the "
+            f"{n} optical points"
+        )
+        return AcousticPoints(pts.astype(np.float32), cols, "fill", reason)
     modes = pipe.summary()["modes"]
     reason = f"optical map has {n} points (< {fb.min_points}); frame modes {modes}"
-    return pts.astype(np.float32), cols, reason
+    return AcousticPoints(pts.astype(np.float32), cols, "replace", reason)
 
 
 def run(

@@ -292,7 +292,11 @@ def write_report(
     if modes:
         parts.append("Frames per mode: " + ", ".join(f"{k} {v}" for k, v in modes.items()) + ".\n")
     fb = res.run.get("fallback")
-    if fb:
+    if fb and fb.get("mode") == "fill":
+        parts.append(
+            f"Where the camera saw nothing the {fb['source']} model fills in ({fb['reason']}).\n"
+        )
+    elif fb:
         parts.append(f"The optics failed: the map is the {fb['source']} model ({fb['reason']}).\n")
     parts.append("## Reconstruction\n")
     parts.append("![reconstruction views](recon_views.png)\n")

@@ -18,8 +18,9 @@ from __future__ import annotations
 
 import json
 import platform
+from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
 import torch
@@ -29,6 +30,31 @@ from sonar_mast3r.fusion import sim3
 from sonar_mast3r.fusion.pipeline import Pipeline
 from sonar_mast3r.io.atomic import write_bytes, write_json, write_npz, write_text
 from sonar_mast3r.optical.color import correct_colors
+
+
+@dataclass
+class AcousticPoints:
+    """Points of the acoustic model written into ``reconstruction.ply`` by the runner.
+
+    ``mode == "replace"``: the optics failed and they are the whole map (paper: > 12 NTU);
+    ``mode == "fill"``: they are added where the camera saw nothing.
+    """
+
+    points: np.ndarray
+    """(N, 3) float32, world frame, metres."""
+    colors: np.ndarray
+    """(N, 3) uint8, projected from the camera frames."""
+    mode: Literal["replace", "fill"]
+    reason: str
+
+    def to_json(self) -> dict[str, Any]:
+        return {
+            "source": "acoustic",
+            "mode": self.mode,
+            "points": len(self.points),
+            "reason": self.reason,
+        }
+
 
 OUTPUT_FILES = ("reconstruction.ply", "keyframes.npz", "trajectory.tum", "frames.jsonl", "run.json")
 
@@ -145,21 +171,25 @@ def write_outputs(
     extra: dict[str, Any] | None = None,
     wall_s: float | None = None,
     cloud: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None,
-    fallback: tuple[np.ndarray, np.ndarray, str] | None = None,
+    fallback: AcousticPoints | None = None,
 ) -> dict[str, Path]:
     """Write the five run files into ``out``; returns their paths.
 
     ``cloud``: ``pipe.point_cloud()`` when the caller already has it (it is not recomputed).
 
-    ``fallback = (points, colours, reason)`` replaces the optical map in ``reconstruction.ply``
-    (the acoustic model when the optics failed); ``run.json`` then says so under ``fallback``.
+    ``fallback``: acoustic points that replace the optical map in ``reconstruction.ply`` (the
+    optics failed) or are added to it (where the camera saw nothing); ``run.json`` says so
+    under ``fallback``.
     """
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     pts, cols, _ = cloud if cloud is not None else pipe.point_cloud()
     n_optical = len(pts)
-    if fallback is not None:
-        pts, cols = fallback[0], fallback[1]
+    if fallback is not None and fallback.mode == "replace":
+        pts, cols = fallback.points, fallback.colors
+    elif fallback is not None:
+        pts = np.concatenate([np.asarray(pts, np.float32), fallback.points.astype(np.float32)])
+        cols = np.concatenate([np.asarray(cols, np.uint8), fallback.colors.astype(np.uint8)])
     write_bytes(out / "reconstruction.ply", ply_bytes(pts, cols))
     arr = keyframe_arrays(pipe)
     write_npz(out / "keyframes.npz", **arr)
@@ -193,7 +223,7 @@ def write_outputs(
         },
         "frames_per_second": (len(processed) / (ms_total / 1e3)) if ms_total > 0 else None,
         "wall_seconds": wall_s,
-        "fallback": None if fallback is None else {"source": "acoustic", "reason": fallback[2]},
+        "fallback": None if fallback is None else fallback.to_json(),
         **(extra or {}),
     }
     write_json(out / "run.json", run)
