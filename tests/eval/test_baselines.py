@@ -43,3 +43,22 @@ def test_acoustic_only_colours_the_visible_top(tmp_path):
     under &= out.points[:, 2] < 0.0
     assert not red[under].any()
     assert json.loads((tmp_path / "ac" / "run.json").read_text())["method"] == "acoustic-only"
+
+
+def test_observed_surface_drops_unseen_faces():
+    """A floor slab seen from above: the top face stays, the underside and the faces at the
+    grid's border (nobody saw beyond them) go."""
+    from sonar_mast3r.eval.baselines import grid_surface_points
+    from sonar_mast3r.io.grid import OccupancyGrid
+
+    occ = np.zeros((20, 20, 10), bool)
+    occ[:, :, 2:4] = True  # a slab through the whole grid, 2 voxels thick
+    obs = np.zeros(occ.shape, np.int32)
+    obs[:, :, 2:] = 5  # the sonar saw the slab and the water above it, nothing below
+    grid = OccupancyGrid(occ, np.zeros(3), 0.05, obs, occ.astype(np.int32) * 5)
+    allp = grid_surface_points(grid, 0.01)
+    seen = grid_surface_points(grid, 0.01, observed_only=True)
+    top = 0.20  # z of the slab's top face
+    assert np.any(np.abs(allp[:, 2] - 0.10) < 1e-6)  # the full mesh has the underside
+    assert len(seen) > 0.8 * (allp[:, 2] > top - 1e-6).sum()
+    assert np.all(np.abs(seen[:, 2] - top) < 0.026)  # the top face only (within half a voxel)

@@ -124,7 +124,7 @@ def test_acoustic_fill_adds_only_what_the_camera_did_not_see(tmp_path):
 
     ds = synthetic_dataset(4, path_length=0.2)
     grid = analytic_grid()
-    surf = grid_surface_points(grid, 0.01)
+    surf = grid_surface_points(grid, 0.01, observed_only=True)
     cfg = FusionConfig()
     cfg.fallback.fill_distance = 0.05
     # the optical map covers the half x < median of the acoustic surface (plus 1 mm noise)

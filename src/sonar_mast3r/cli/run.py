@@ -139,7 +139,8 @@ def acoustic_fallback(cloud, pipe, grid, ds, cfg):
 
     from sonar_mast3r.eval.baselines import AcousticOnlyConfig, grid_surface_points, project_colors
 
-    pts = grid_surface_points(grid, fb.surface_spacing)
+    # only faces the sonar saw from free space (no underside of the floor, no grid border)
+    pts = grid_surface_points(grid, fb.surface_spacing, observed_only=True)
     if fill:
         d = cKDTree(optical).query(pts, distance_upper_bound=fb.fill_distance, workers=-1)[0]
         pts = pts[d > fb.fill_distance]

@@ -45,12 +45,18 @@ def surface_voxels(occ: np.ndarray) -> np.ndarray:
     return occ & ~inner
 
 
-def grid_surface_points(grid: OccupancyGrid, spacing: float, seed: int = 0) -> np.ndarray:
+def grid_surface_points(
+    grid: OccupancyGrid, spacing: float, seed: int = 0, *, observed_only: bool = False
+) -> np.ndarray:
     """Points (N, 3) on the surface of the occupied region of ``grid`` (world frame).
 
     Uses the acoustic owner's mesher (``sonar_mast3r.acoustic.mesh.grid_to_mesh``) when it is
     available and samples its faces every ``spacing``; otherwise the centres of the surface
-    voxels.
+    voxels. ``observed_only`` keeps only the points that face observed free space: 3/4 of a
+    voxel along the face normal, one side is occupied and the other was seen free by the sonar
+    (``obs_count > 0``; a grid without counts counts as seen). That drops the faces nobody saw:
+    the underside of the floor layer and the walls where the occupied region meets the grid's
+    border.
     """
     try:
         from sonar_mast3r.acoustic.mesh import grid_to_mesh
@@ -62,9 +68,35 @@ def grid_surface_points(grid: OccupancyGrid, spacing: float, seed: int = 0) -> n
         mesh = grid_to_mesh(grid)
         if len(mesh.faces):
             n = max(1, round(float(mesh.area) / spacing**2))
-            pts, _ = trimesh.sample.sample_surface(mesh, n, seed=seed)
-            return np.asarray(pts, dtype=np.float64)
+            pts, face = trimesh.sample.sample_surface(mesh, n, seed=seed)
+            pts = np.asarray(pts, dtype=np.float64)
+            if observed_only:
+                pts = pts[_faces_observed_space(grid, pts, mesh.face_normals[face])]
+            return pts
     return grid.centers(np.argwhere(surface_voxels(grid.occupied)))
+
+
+def _faces_observed_space(grid: OccupancyGrid, pts: np.ndarray, normals: np.ndarray) -> np.ndarray:
+    """Mask (N,) of surface points with an occupied voxel on one side and an observed free
+    voxel on the other (3/4 voxel along the normal, either orientation)."""
+    occ = np.asarray(grid.occupied)
+    obs = grid.obs_count
+    # a grid without observation counts (None or all zero, e.g. ground truth): all seen
+    seen = np.asarray(obs) > 0 if obs is not None and np.any(obs) else np.ones_like(occ)
+    shape = np.array(occ.shape)
+
+    def lookup(q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        idx = np.floor((q - np.asarray(grid.origin)) / grid.voxel_size).astype(np.int64)
+        inside = np.all((idx >= 0) & (idx < shape), axis=1)
+        i = np.clip(idx, 0, shape - 1)
+        o = occ[i[:, 0], i[:, 1], i[:, 2]] & inside
+        free = seen[i[:, 0], i[:, 1], i[:, 2]] & ~occ[i[:, 0], i[:, 1], i[:, 2]] & inside
+        return o, free
+
+    step = 0.75 * grid.voxel_size * np.asarray(normals)
+    o_plus, f_plus = lookup(pts + step)
+    o_minus, f_minus = lookup(pts - step)
+    return (o_plus & f_minus) | (o_minus & f_plus)
 
 
 def project_colors(
