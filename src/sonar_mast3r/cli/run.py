@@ -132,8 +132,8 @@ def acoustic_fallback(cloud, pipe, grid, ds, cfg):
         return None
     optical = np.asarray(cloud[0])
     n = len(optical)
-    fill = n >= fb.min_points
-    if fill and fb.fill_distance is None:
+    mode = "fill" if n >= fb.min_points else "replace"
+    if mode == "fill" and fb.fill_distance is None:
         return None
     from scipy.spatial import cKDTree
 
@@ -141,22 +141,21 @@ def acoustic_fallback(cloud, pipe, grid, ds, cfg):
 
     # only faces the sonar saw from free space (no underside of the floor, no grid border)
     pts = grid_surface_points(grid, fb.surface_spacing, observed_only=True)
-    if fill:
+    if mode == "fill":
         d = cKDTree(optical).query(pts, distance_upper_bound=fb.fill_distance, workers=-1)[0]
         pts = pts[d > fb.fill_distance]
         if len(pts) == 0:
             return None
-    ac = AcousticOnlyConfig(surface_spacing=fb.surface_spacing)
-    cols, _ = project_colors(pts, ds.optical, ac, occluder_radius=grid.voxel_size)
-    if fill:
         reason = (
             f"{len(pts)} acoustic surface points farther than {fb.fill_distance:g} m from the "
             f"{n} optical points"
         )
-        return AcousticPoints(pts.astype(np.float32), cols, "fill", reason)
-    modes = pipe.summary()["modes"]
-    reason = f"optical map has {n} points (< {fb.min_points}); frame modes {modes}"
-    return AcousticPoints(pts.astype(np.float32), cols, "replace", reason)
+    else:
+        modes = pipe.summary()["modes"]
+        reason = f"optical map has {n} points (< {fb.min_points}); frame modes {modes}"
+    ac = AcousticOnlyConfig(surface_spacing=fb.surface_spacing)
+    cols, _ = project_colors(pts, ds.optical, ac, occluder_radius=grid.voxel_size)
+    return AcousticPoints(pts.astype(np.float32), cols, mode, reason)
 
 
 def run(

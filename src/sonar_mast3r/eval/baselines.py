@@ -83,15 +83,13 @@ def _faces_observed_space(grid: OccupancyGrid, pts: np.ndarray, normals: np.ndar
     obs = grid.obs_count
     # a grid without observation counts (None or all zero, e.g. ground truth): all seen
     seen = np.asarray(obs) > 0 if obs is not None and np.any(obs) else np.ones_like(occ)
-    shape = np.array(occ.shape)
 
     def lookup(q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        idx = np.floor((q - np.asarray(grid.origin)) / grid.voxel_size).astype(np.int64)
-        inside = np.all((idx >= 0) & (idx < shape), axis=1)
-        i = np.clip(idx, 0, shape - 1)
-        o = occ[i[:, 0], i[:, 1], i[:, 2]] & inside
-        free = seen[i[:, 0], i[:, 1], i[:, 2]] & ~occ[i[:, 0], i[:, 1], i[:, 2]] & inside
-        return o, free
+        """(occupied, observed free) of the voxels holding points q; False outside."""
+        idx, inside = grid.voxel_indices(q)
+        o = occ[idx[:, 0], idx[:, 1], idx[:, 2]]
+        s = seen[idx[:, 0], idx[:, 1], idx[:, 2]]
+        return o & inside, s & ~o & inside
 
     step = 0.75 * grid.voxel_size * np.asarray(normals)
     o_plus, f_plus = lookup(pts + step)

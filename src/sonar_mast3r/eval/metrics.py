@@ -176,8 +176,7 @@ def points_to_grid(points: np.ndarray, like: OccupancyGrid) -> np.ndarray:
     occ = np.zeros(like.shape, dtype=bool)
     if len(points) == 0:
         return occ
-    idx = np.floor((np.asarray(points) - like.origin) / like.voxel_size).astype(np.int64)
-    ok = np.all((idx >= 0) & (idx < np.array(like.shape)), axis=1)
+    idx, ok = like.voxel_indices(points)
     idx = idx[ok]
     occ[idx[:, 0], idx[:, 1], idx[:, 2]] = True
     return occ
@@ -194,8 +193,7 @@ def resample_grid(src: OccupancyGrid, like: OccupancyGrid) -> np.ndarray:
     # coarser source: look up every target voxel centre in the source grid
     idx = np.indices(like.shape).reshape(3, -1).T
     c = like.centers(idx)
-    j = np.floor((c - src.origin) / src.voxel_size).astype(np.int64)
-    ok = np.all((j >= 0) & (j < np.array(src.shape)), axis=1)
+    j, ok = src.voxel_indices(c)
     out = np.zeros(len(c), dtype=bool)
     out[ok] = src.occupied[j[ok, 0], j[ok, 1], j[ok, 2]]
     return out.reshape(like.shape)

@@ -37,6 +37,14 @@ class OccupancyGrid:
         """World coordinates (N, 3) of voxel centres for integer indices (N, 3)."""
         return self.origin + (np.asarray(indices) + 0.5) * self.voxel_size
 
+    def voxel_indices(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Integer indices (N, 3) of the voxels holding world points (N, 3), clamped into the
+        grid, and the mask (N,) of points that lie inside it."""
+        idx = np.floor((np.asarray(points) - self.origin) / self.voxel_size).astype(np.int64)
+        shape = np.array(self.shape)
+        inside = np.all((idx >= 0) & (idx < shape), axis=1)
+        return np.clip(idx, 0, shape - 1), inside
+
     def occupied_centers(self) -> np.ndarray:
         """World coordinates (N, 3) of the centres of all occupied voxels."""
         return self.centers(np.argwhere(self.occupied))
