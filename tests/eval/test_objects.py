@@ -83,7 +83,66 @@ def test_bumpy_floor_is_removed_with_its_heightfield():
         np.eye(3),
         np.array([0.20, 0.10, 0.06]),
     )
-    plane = size_table(pts, [obj]).rows[0]
-    true_floor = size_table(pts, [obj], floor=floor).rows[0]
+    fixed = ObjectSizeConfig(floor_noise_k=0.0)  # the spec's fixed 1 cm clearance
+    plane = size_table(pts, [obj], fixed).rows[0]
+    true_floor = size_table(pts, [obj], fixed, floor=floor).rows[0]
     assert plane.rel_error > 0.3  # floor within the 5 cm margin counted: 0.30 m
     assert true_floor.measured == pytest.approx(0.20, rel=0.02)
+    # the adaptive clearance reads the floor's rise from the ring around the box
+    adaptive = size_table(pts, [obj]).rows[0]
+    assert adaptive.clearance > 0.02
+    assert adaptive.measured == pytest.approx(0.20, rel=0.03)
+    assert size_table(pts, [obj], floor=floor).rows[0].measured == pytest.approx(0.20, rel=0.02)
+
+
+def test_noisy_floor_raises_the_clearance():
+    """Depth noise of 1 cm (a camera looking down) scatters the floor of the 5 cm margin above
+    the fixed 1 cm clearance; the clearance read from the ring around the box keeps the size."""
+    import trimesh
+
+    from sonar_mast3r.io.dataset import ObjectTruth
+
+    ground = trimesh.Trimesh(
+        [[-0.5, -0.5, 0], [0.5, -0.5, 0], [0.5, 0.5, 0], [-0.5, 0.5, 0]], [[0, 1, 2], [0, 2, 3]]
+    )
+    box = trimesh.creation.box(extents=(0.30, 0.12, 0.08))
+    box.apply_translation((0.0, 0.0, 0.04))
+    pts = np.vstack(
+        [
+            trimesh.sample.sample_surface(ground, 300_000, seed=1)[0],
+            trimesh.sample.sample_surface(box, 60_000, seed=2)[0],
+        ]
+    )
+    pts = pts[pts[:, 2] > -1e-9]  # no underside: a camera sees what faces it
+    rng = np.random.default_rng(3)
+    pts[:, 2] += rng.normal(0.0, 0.01, len(pts))
+    obj = ObjectTruth(
+        "box",
+        0.30,
+        "obb_max_extent",
+        np.array([0, 0, 0.04]),
+        np.eye(3),
+        np.array([0.30, 0.12, 0.08]),
+    )
+    fixed = size_table(pts, [obj], ObjectSizeConfig(floor_noise_k=0.0)).rows[0]
+    table = size_table(pts, [obj])
+    row = table.rows[0]
+    assert fixed.rel_error > 0.25  # the inflated box: 0.40 m
+    assert row.floor_sigma == pytest.approx(0.01, rel=0.1)
+    assert row.clearance == pytest.approx(0.03, abs=0.004)
+    assert row.measured == pytest.approx(0.30, rel=0.03)
+    d = table.to_dict()["objects"][0]
+    assert d["clearance"] == row.clearance and d["floor_sigma"] == row.floor_sigma
+
+
+def test_clearance_never_removes_the_object():
+    from sonar_mast3r.eval.objects import floor_clearance
+    from sonar_mast3r.io.dataset import ObjectTruth
+
+    flat = ObjectTruth(
+        "net", 0.36, "obb_max_extent", np.zeros(3), np.eye(3), np.array([0.36, 0.33, 0.03])
+    )
+    cfg = ObjectSizeConfig()
+    assert floor_clearance(flat, cfg, (0.0, 0.05, 1000)) == pytest.approx(0.015)
+    assert floor_clearance(flat, cfg, (0.0, 0.001, 1000)) == pytest.approx(0.01)
+    assert floor_clearance(flat, cfg, None) == pytest.approx(0.01)

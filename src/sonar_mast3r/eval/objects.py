@@ -3,11 +3,21 @@
 Follows spec-simulator §7.3 ("Object size error") and the layout of the paper's Table II:
 for each GT object, the reconstructed points inside its oriented box inflated by
 ``margin`` (5 cm), minus floor points, after a radius outlier filter, give a robust extent.
-Floor points are those below ``h(x, y) + floor_clearance``, where ``h`` is the true floor
+Floor points are those below ``h(x, y) + clearance``, where ``h`` is the true floor
 height (:class:`~sonar_mast3r.io.dataset.FloorHeightfield`) when the ground truth has one,
 else the plane ``floor_z``: on the simulated gravel floor the relief around an object reaches
 1-2 cm, so the plane rule alone counts true floor as object (the GT surface itself measures a
 brick 24 % too long that way, and exactly with the heightfield).
+
+The clearance adapts to the map's own floor noise (:func:`floor_noise`): a reconstructed floor
+scattered by sigma around the true one puts points of the 5 cm margin above any fixed 1 cm
+clearance, and the trimmed range then reports the inflated box (with perfect points plus 1 cm
+of depth noise a brick measures +45 % under the fixed rule). The floor points in a ring just
+outside the margin (no object's box in it) give the offset ``mu`` and robust sigma of the
+map's floor relative to the true floor, and the clearance becomes
+``max(floor_clearance, mu + floor_noise_k * sigma)``, capped at ``max_clearance_frac`` of the
+object's box height so that the object itself is never removed. On a clean map (sigma of a
+few mm) this is the spec's 1 cm rule; ``floor_noise_k = 0`` restores it everywhere.
 
 * ``size_definition == "obb_max_extent"``: the extent along the GT box axis ``size_axis``
   (default: the axis of the largest GT extent) — a trimmed range of the points' projections.
@@ -43,6 +53,16 @@ class ObjectSizeConfig(BaseModel):
     trim: float = Field(0.0025, description="quantile trimmed at each end of an extent")
     min_points: int = Field(30, description="fewer points than this = not detected")
     slice_width: float = Field(0.02, description="slice length along a cylinder's axis [m]")
+    floor_noise_k: float = Field(
+        3.0, ge=0.0, description="clearance = mu + k sigma of the map's floor noise (0: fixed)"
+    )
+    floor_ring: float = Field(
+        0.10, gt=0.0, description="ring beyond the margin where floor noise is read [m]"
+    )
+    floor_ring_min_points: int = Field(50, ge=3, description="fewer ring points: fixed clearance")
+    max_clearance_frac: float = Field(
+        0.5, gt=0.0, le=1.0, description="clearance never above this fraction of the box height"
+    )
 
 
 @dataclass
@@ -58,6 +78,10 @@ class ObjectSize:
     abs_error: float | None = None
     rel_error: float | None = None
     """Signed relative error ``(measured - truth) / truth`` (fraction, not %)."""
+    clearance: float | None = None
+    """Height above the true floor below which points counted as floor here [m]."""
+    floor_sigma: float | None = None
+    """Robust sigma of the map's floor around the object [m] (None: too few ring points)."""
 
     @property
     def detected(self) -> bool:
@@ -143,16 +167,60 @@ def above_floor(
     return p[:, 2] >= base + cfg.floor_clearance
 
 
+def floor_noise(
+    points: np.ndarray,
+    obj: ObjectTruth,
+    objects: list[ObjectTruth],
+    cfg: ObjectSizeConfig,
+    floor: FloorHeightfield | None = None,
+) -> tuple[float, float, int] | None:
+    """Offset and robust sigma [m] of the map's floor around ``obj``, and the sample count.
+
+    Reads the points (N, 3, world) in the ring between ``obj``'s box inflated by ``margin``
+    and by ``margin + floor_ring``, minus every object's inflated box; residuals are heights
+    above the true floor (``floor`` or the plane ``floor_z``), within +-15 cm. ``mu`` is their
+    median, sigma ``1.4826 * MAD``. None when fewer than ``floor_ring_min_points`` remain.
+    """
+    p = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+    sel = points_in_obb(p, obj, cfg.margin + cfg.floor_ring) & ~points_in_obb(p, obj, cfg.margin)
+    for o in objects:
+        sel[sel] = ~points_in_obb(p[sel], o, cfg.margin)
+    p = p[sel]
+    base = cfg.floor_z if floor is None else floor.sample(p[:, 0], p[:, 1])
+    r = p[:, 2] - base
+    r = r[np.abs(r) < 0.15]  # other structures, not floor
+    if len(r) < cfg.floor_ring_min_points:
+        return None
+    mu = float(np.median(r))
+    return mu, float(1.4826 * np.median(np.abs(r - mu))), len(r)
+
+
+def floor_clearance(
+    obj: ObjectTruth, cfg: ObjectSizeConfig, noise: tuple[float, float, int] | None
+) -> float:
+    """The clearance [m] for ``obj``: ``max(floor_clearance, mu + k sigma)``, capped at
+    ``max_clearance_frac`` of the box height (see the module docstring)."""
+    c = cfg.floor_clearance
+    if noise is not None and cfg.floor_noise_k > 0:
+        c = max(c, noise[0] + cfg.floor_noise_k * noise[1])
+    return float(min(c, cfg.max_clearance_frac * float(obj.extents[2])))
+
+
 def object_points(
     points: np.ndarray,
     obj: ObjectTruth,
     cfg: ObjectSizeConfig,
     floor: FloorHeightfield | None = None,
+    clearance: float | None = None,
 ) -> np.ndarray:
-    """The reconstructed points attributed to ``obj``, in the object's box frame (N, 3)."""
+    """The reconstructed points attributed to ``obj``, in the object's box frame (N, 3).
+
+    ``clearance``: floor clearance [m] (default ``cfg.floor_clearance``)."""
     pts = np.asarray(points, dtype=np.float64).reshape(-1, 3)
     pts = pts[np.all(np.isfinite(pts), axis=1)]
     sel = points_in_obb(pts, obj, cfg.margin)
+    if clearance is not None:
+        cfg = cfg.model_copy(update={"floor_clearance": clearance})
     sel[sel] = above_floor(pts[sel], cfg, floor)
     sel_pts = _radius_filter(pts[sel], cfg.outlier_radius, cfg.outlier_min_neighbors)
     return (sel_pts - obj.center) @ np.asarray(obj.rotation)
@@ -191,24 +259,26 @@ def size_table(
     """Measure every GT object in the reconstructed points (N, 3, world frame); ``floor``:
     the true floor heights, if known (else the plane ``cfg.floor_z``)."""
     cfg = cfg or ObjectSizeConfig()
+    pts = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+    pts = pts[np.all(np.isfinite(pts), axis=1)]
     rows = []
     for obj in objects:
-        local = object_points(points, obj, cfg, floor)
-        if len(local) < cfg.min_points:
-            rows.append(
-                ObjectSize(obj.name, float(obj.size), obj.size_definition, None, len(local))
-            )
-            continue
-        m = measure_size(local, obj, cfg)
-        rows.append(
-            ObjectSize(
-                obj.name,
-                float(obj.size),
-                obj.size_definition,
-                m,
-                len(local),
-                m - float(obj.size),
-                (m - float(obj.size)) / float(obj.size),
-            )
+        noise = floor_noise(pts, obj, objects, cfg, floor) if cfg.floor_noise_k > 0 else None
+        clear = floor_clearance(obj, cfg, noise)
+        sigma = None if noise is None else noise[1]
+        local = object_points(pts, obj, cfg, floor, clear)
+        row = ObjectSize(
+            obj.name,
+            float(obj.size),
+            obj.size_definition,
+            None,
+            len(local),
+            clearance=clear,
+            floor_sigma=sigma,
         )
+        if len(local) >= cfg.min_points:
+            row.measured = m = measure_size(local, obj, cfg)
+            row.abs_error = m - float(obj.size)
+            row.rel_error = (m - float(obj.size)) / float(obj.size)
+        rows.append(row)
     return SizeTable(rows)
