@@ -6,11 +6,13 @@ import json
 
 import numpy as np
 import pytest
+import torch
 import yaml
 from typer.testing import CliRunner
 
 import sonar_mast3r.cli.run as run_cli
 from sonar_mast3r.cli.main import build_app
+from sonar_mast3r.fusion import sim3
 from sonar_mast3r.fusion.config import load_fusion_config
 from sonar_mast3r.fusion.outputs import OUTPUT_FILES, read_ply_points
 from sonar_mast3r.fusion.pipeline import GridDepth
@@ -110,9 +112,26 @@ def test_cli_run_matches_streaming_api(on_disk, tmp_path, monkeypatch) -> None:
         from scipy.spatial import cKDTree
 
         assert cKDTree(pts).query(fill)[0].min() > cfg.fallback.fill_distance
+        assert not pipe.seen_through(fill, cfg.fallback.fill_free_margin).any()
     else:
         assert fb is None
     assert run["totals"]["points"] == len(pts_cli) and run["totals"]["optical_points"] == len(pts)
+
+    # seen_through: the points half-way along a keyframe's confident rays are free space the
+    # camera saw; its surface points, and points 10 cm behind them, are not
+    kf0 = pipe.map.keyframes[0]
+    T = pipe.world_pose(kf0.keyframe_id)
+    m = (kf0.C_mean > cfg.keyframes.export_conf) & torch.isfinite(kf0.X).all(-1)
+    X = kf0.X[m].double()
+    cam = sim3.act(T, torch.zeros(1, 3, dtype=torch.float64))
+    surface = sim3.act(T, X)
+    along = (surface - cam) / (surface - cam).norm(dim=-1, keepdim=True)
+    half = (cam + 0.5 * (surface - cam)).numpy()
+    behind = (surface + 0.10 * along).numpy()
+    assert pipe.seen_through(half, 0.05).mean() > 0.95  # a few round off the image edge
+    assert pipe.seen_through(surface.numpy(), 0.05).mean() < 0.05
+    assert pipe.seen_through(behind, 0.05).mean() < 0.05
+    assert pipe.seen_through(np.zeros((0, 3)), 0.05).shape == (0,)
 
 
 def test_acoustic_fill_adds_only_what_the_camera_did_not_see(tmp_path):
@@ -127,6 +146,7 @@ def test_acoustic_fill_adds_only_what_the_camera_did_not_see(tmp_path):
     surf = grid_surface_points(grid, 0.01, observed_only=True)
     cfg = FusionConfig()
     cfg.fallback.fill_distance = 0.05
+    cfg.fallback.fill_free_margin = None  # no pipeline here: its keyframes are tested above
     # the optical map covers the half x < median of the acoustic surface (plus 1 mm noise)
     half = surf[surf[:, 0] < np.median(surf[:, 0])]
     optical = half + np.random.default_rng(0).normal(0, 0.001, half.shape)

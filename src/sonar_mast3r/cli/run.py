@@ -122,7 +122,9 @@ def acoustic_fallback(cloud, pipe, grid, ds, cfg):
     """The acoustic points to write into the map (``cfg.fallback.mode == "acoustic"``), or
     None: the whole acoustic model when the optical map ``cloud`` (``pipe.point_cloud()``) is
     (nearly) empty (paper: the optics fail > 12 NTU), else its surface points farther than
-    ``fill_distance`` from every optical point (what the camera did not see)."""
+    ``fill_distance`` from every optical point (what the camera did not see), less those a
+    keyframe's confident depth reaches beyond by ``fill_free_margin`` (the camera saw through
+    them: :meth:`Pipeline.seen_through`)."""
     import numpy as np
 
     from sonar_mast3r.fusion.outputs import AcousticPoints
@@ -144,12 +146,18 @@ def acoustic_fallback(cloud, pipe, grid, ds, cfg):
     if mode == "fill":
         d = cKDTree(optical).query(pts, distance_upper_bound=fb.fill_distance, workers=-1)[0]
         pts = pts[d > fb.fill_distance]
+        seen = 0
+        if fb.fill_free_margin is not None and len(pts):
+            through = pipe.seen_through(pts, fb.fill_free_margin)
+            pts, seen = pts[~through], int(through.sum())
         if len(pts) == 0:
             return None
         reason = (
             f"{len(pts)} acoustic surface points farther than {fb.fill_distance:g} m from the "
             f"{n} optical points"
         )
+        if seen:
+            reason += f" ({seen} more left out: the camera saw through them)"
     else:
         modes = pipe.summary()["modes"]
         reason = f"optical map has {n} points (< {fb.min_points}); frame modes {modes}"

@@ -165,6 +165,12 @@ class FallbackConfig(_Cfg):
         "than this [m] from every optical point are added to the map (what the camera did not "
         "see); null: the optical map alone",
     )
+    fill_free_margin: float | None = Field(
+        0.05,
+        gt=0,
+        description="fill points that a keyframe's confident depth lies more than this [m] "
+        "beyond are left out: the camera saw through them (null: keep every fill point)",
+    )
 
 
 class FusionConfig(_Cfg):

@@ -679,6 +679,40 @@ class Pipeline:
             return np.zeros((0, 3), np.float32), np.zeros((0, 3), np.uint8), np.zeros(0, np.int32)
         return np.concatenate(pts), np.concatenate(cols), np.concatenate(ids)
 
+    def seen_through(
+        self, points: np.ndarray, margin: float, conf: float | None = None
+    ) -> np.ndarray:
+        """Boolean mask (N,): the points (N, 3, world, metres) that some keyframe's camera saw
+        through, i.e. that project into a keyframe pixel with confidence ``C̄ > conf`` (default
+        ``export_conf``) whose depth lies more than ``margin`` metres beyond the point's.
+
+        That pixel's ray crossed the point's place on its way to a surface farther away, so the
+        camera reports free space there (used to keep the acoustic fill out of what the camera
+        saw). Depths are z in the keyframe's rectified pinhole frame, nearest pixel.
+        """
+        conf = self.config.keyframes.export_conf if conf is None else conf
+        pts = torch.as_tensor(np.asarray(points), dtype=torch.float64, device=self.device)
+        out = torch.zeros(len(pts), dtype=torch.bool, device=self.device)
+        if len(pts) == 0:
+            return out.cpu().numpy()
+        K = torch.as_tensor(self.camera.K, dtype=torch.float64, device=self.device)
+        for kf in self.map.keyframes:
+            T = self.world_pose(kf.keyframe_id).to(device=self.device, dtype=torch.float64)  # type: ignore[arg-type]
+            s = sim3.scale(T)
+            q = sim3.act(sim3.inv(T), pts)  # canonical keyframe frame (scale s to metres)
+            z = q[:, 2]
+            front = z > 1e-6
+            uv = q[:, :2] / torch.where(front, z, torch.ones_like(z))[:, None]
+            u = torch.round(K[0, 0] * uv[:, 0] + K[0, 2])
+            v = torch.round(K[1, 1] * uv[:, 1] + K[1, 2])
+            ok = front & (u >= 0) & (u < self.W) & (v >= 0) & (v < self.H)
+            idx = (v[ok] * self.W + u[ok]).long()
+            Xz = kf.X.reshape(-1, 3)[idx, 2].double()
+            good = (kf.C_mean.reshape(-1)[idx] > conf) & torch.isfinite(Xz)
+            through = good & ((Xz - z[ok]) * s > margin)
+            out[torch.nonzero(ok).squeeze(1)[through]] = True
+        return out.cpu().numpy()
+
     def summary(self) -> dict[str, Any]:
         modes: dict[str, int] = {}
         for r in self.results:
