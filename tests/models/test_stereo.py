@@ -309,3 +309,19 @@ def test_flat_images_give_floor_outputs(model, pair):
     assert torch.allclose(p.C_i, torch.ones_like(p.C_i)) and p.Q_i.max() < 1e-3
     assert torch.isfinite(p.X_ii).all() and torch.isfinite(p.X_ji).all()
     assert torch.allclose(p.D_i.norm(dim=-1), torch.ones(1, H, W), atol=1e-5)
+
+
+def test_full_resolution_flow_option(pair):
+    """flow_finest_scale: 0 refines DIS at the flow image's resolution (the preset stops one
+    level above); the textured plane's depth stays right."""
+    default = StereoConfig().setup()
+    assert default._flow_engine().getFinestScale() == 1  # DIS medium's own level
+    full = StereoConfig(flow_finest_scale=0).setup()
+    assert full._flow_engine().getFinestScale() == 0
+    img_i, img_j, depth_i, _, T_ij = pair
+    p = _predict(full, img_i, img_j, T_ij)
+    conf = p.C_i[0].numpy() > 2.0
+    assert conf.mean() > 0.8
+    assert np.median(_rel_depth_error(p.X_ii[0], depth_i)[conf]) < 0.02
+    with pytest.raises(ValueError):
+        StereoConfig(flow_finest_scale=-1)

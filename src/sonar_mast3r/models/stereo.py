@@ -64,6 +64,9 @@ class StereoConfig(BaseModel):
     """Flow and geometry are computed on images resized by this factor, then upsampled."""
     flow_min_width: int = Field(256, ge=8)
     """...but never narrower than this (or the image): small images keep their resolution."""
+    flow_finest_scale: int | None = Field(None, ge=0, le=4)
+    """Finest pyramid level DIS refines to (0: the flow image's own resolution, 1: half of it;
+    ``None``: the preset's, 1 for ``medium``)."""
     flow_prior_depth: float | None = Field(0.6, gt=0.0)
     """Depth [m] of the fronto-parallel plane whose homography pre-warps the second image
     before flow (typical standoff; ``None``: rotation only). Guides DIS through large,
@@ -639,6 +642,8 @@ class StereoModel(PointmapModel):
         # One DIS instance per model: reusing it avoids rebuilding its buffers for every pair.
         if self._dis is None:
             self._dis = cv2.DISOpticalFlow_create(_DIS_PRESETS[self.config.flow_preset])
+            if self.config.flow_finest_scale is not None:
+                self._dis.setFinestScale(self.config.flow_finest_scale)
         return self._dis
 
     def _flow_size(self, H: int, W: int) -> tuple[int, int]:
