@@ -96,3 +96,18 @@ def test_iou_inside_a_region_of_interest():
     b = OccupancyGrid(extra, np.zeros(3), 0.1)
     assert grid_iou(b, a).iou < 1.0
     assert grid_iou(b, a, (0, 0, 0), (0.6, 0.6, 0.6)).iou == 1.0
+
+
+def test_surface_tree_gives_exact_distances():
+    """The sliding-midpoint tree returns the same nearest distances as a default k-d tree,
+    also for queries far off the surface."""
+    from scipy.spatial import cKDTree
+
+    from sonar_mast3r.eval.metrics import surface_tree
+
+    rng = np.random.default_rng(0)
+    xy = rng.uniform(-0.5, 0.5, (50_000, 2))
+    plane = np.c_[xy, 0.002 * np.sin(20 * xy[:, 0])]
+    q = np.c_[rng.uniform(-0.6, 0.6, (2000, 2)), rng.uniform(-0.3, 0.3, 2000)]
+    d_ref = cKDTree(plane).query(q)[0]
+    np.testing.assert_array_equal(surface_tree(plane).query(q)[0], d_ref)

@@ -27,6 +27,7 @@ from sonar_mast3r.eval.metrics import (
     sample_surface,
     surface_iou,
     surface_metrics,
+    surface_tree,
 )
 from sonar_mast3r.eval.objects import (
     ObjectSizeConfig,
@@ -92,7 +93,7 @@ class PreparedGroundTruth:
         self.samples = sample_surface(mesh, cfg.surface_spacing, lo=lo, hi=hi, seed=cfg.seed)
         if len(self.samples) == 0:
             raise DatasetError(Path(str(gt.scene_mesh_path)), "no GT surface inside the ROI")
-        self.tree = cKDTree(self.samples)
+        self.tree = surface_tree(self.samples)
         near = np.zeros(len(self.samples), dtype=bool)
         for o in gt.objects:
             near |= points_in_obb(self.samples, o, cfg.object_margin)

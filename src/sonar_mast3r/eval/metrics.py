@@ -120,6 +120,18 @@ def threshold_key(tau: float) -> str:
     return f"{cm:g}cm"
 
 
+def surface_tree(points: np.ndarray) -> cKDTree:
+    """k-d tree of surface points (N, 3) for nearest-neighbour distances.
+
+    Built with sliding-midpoint splits (``balanced_tree=False``) instead of median splits: on
+    points sampled from surfaces, median splits make thin slabs that prune poorly, and a query
+    a few centimetres off the surface (acoustic fill, outliers) then visits hundreds of leaves.
+    On the demo's 1.1 M GT samples that was 470 us per such query against 22 us; the distances
+    are the same (exact nearest neighbours either way).
+    """
+    return cKDTree(np.asarray(points, dtype=np.float64), balanced_tree=False, compact_nodes=False)
+
+
 def surface_metrics(
     points: np.ndarray,
     gt_samples: np.ndarray,
@@ -148,9 +160,9 @@ def surface_metrics(
             len(points),
             len(gt_samples),
         )
-    tree = gt_tree if gt_tree is not None else cKDTree(gt_samples)
+    tree = gt_tree if gt_tree is not None else surface_tree(gt_samples)
     d_acc, _ = tree.query(points, k=1, workers=-1)
-    d_comp, _ = cKDTree(points).query(gt_samples, k=1, workers=-1)
+    d_comp, _ = surface_tree(points).query(gt_samples, k=1, workers=-1)
     prec, rec, f = {}, {}, {}
     for t in thresholds:
         key = threshold_key(t)
