@@ -146,3 +146,9 @@ def test_clearance_never_removes_the_object():
     assert floor_clearance(flat, cfg, (0.0, 0.05, 1000)) == pytest.approx(0.015)
     assert floor_clearance(flat, cfg, (0.0, 0.001, 1000)) == pytest.approx(0.01)
     assert floor_clearance(flat, cfg, None) == pytest.approx(0.01)
+    # the cap never lowers the spec's 1 cm on an object thinner than 2 cm
+    thin = ObjectTruth(
+        "sheet", 0.3, "obb_max_extent", np.zeros(3), np.eye(3), np.array([0.3, 0.2, 0.012])
+    )
+    assert floor_clearance(thin, cfg, (0.0, 0.05, 1000)) == pytest.approx(0.01)
+    assert floor_clearance(flat, ObjectSizeConfig(floor_noise_k=0), (0.0, 0.05, 1000)) == 0.01

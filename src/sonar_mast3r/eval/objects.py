@@ -15,9 +15,9 @@ clearance, and the trimmed range then reports the inflated box (with perfect poi
 of depth noise a brick measures +45 % under the fixed rule). The floor points in a ring just
 outside the margin (no object's box in it) give the offset ``mu`` and robust sigma of the
 map's floor relative to the true floor, and the clearance becomes
-``max(floor_clearance, mu + floor_noise_k * sigma)``, capped at ``max_clearance_frac`` of the
-object's box height so that the object itself is never removed. On a clean map (sigma of a
-few mm) this is the spec's 1 cm rule; ``floor_noise_k = 0`` restores it everywhere.
+``mu + floor_noise_k * sigma``, capped at ``max_clearance_frac`` of the object's box height so
+that the object itself is never removed, and never below ``floor_clearance``. On a clean map
+(sigma of a few mm) this is the spec's 1 cm rule; ``floor_noise_k = 0`` restores it everywhere.
 
 * ``size_definition == "obb_max_extent"``: the extent along the GT box axis ``size_axis``
   (default: the axis of the largest GT extent) — a trimmed range of the points' projections.
@@ -198,12 +198,12 @@ def floor_noise(
 def floor_clearance(
     obj: ObjectTruth, cfg: ObjectSizeConfig, noise: tuple[float, float, int] | None
 ) -> float:
-    """The clearance [m] for ``obj``: ``max(floor_clearance, mu + k sigma)``, capped at
-    ``max_clearance_frac`` of the box height (see the module docstring)."""
-    c = cfg.floor_clearance
-    if noise is not None and cfg.floor_noise_k > 0:
-        c = max(c, noise[0] + cfg.floor_noise_k * noise[1])
-    return float(min(c, cfg.max_clearance_frac * float(obj.extents[2])))
+    """The clearance [m] for ``obj``: ``mu + k sigma`` capped at ``max_clearance_frac`` of the
+    box height, never below ``floor_clearance`` (see the module docstring)."""
+    if noise is None or cfg.floor_noise_k <= 0:
+        return float(cfg.floor_clearance)
+    raised = min(noise[0] + cfg.floor_noise_k * noise[1], cfg.max_clearance_frac * obj.extents[2])
+    return float(max(cfg.floor_clearance, raised))
 
 
 def object_points(
