@@ -99,7 +99,16 @@ def test_cli_run_matches_streaming_api(on_disk, tmp_path, monkeypatch) -> None:
     )
     for f in ds.optical.frames:
         pipe.step(f)
+    raw = pipe.point_cloud()[0]
+    fit = pipe.refine_depths()  # what `run` does before it exports (refine.enabled)
     pts, cols, _ = pipe.point_cloud()
+    # depth consistency on the test double's (consistent) keyframes: next to nothing moves
+    assert fit is not None and fit.pairs > 0
+    assert fit.residual_after <= fit.residual_before + 1e-9
+    assert float(fit.theta.abs().max()) < 0.02
+    assert raw.shape == pts.shape
+    assert np.percentile(np.linalg.norm(raw - pts, axis=1), 95) < 0.01
+    assert run["depth_refine"]["pairs"] == fit.pairs
     pts_cli, cols_cli = read_ply_points(out / "reconstruction.ply")
     assert len(pts) > 500
     # the CLI's map: the optical points, then the acoustic surface where the camera saw nothing

@@ -110,6 +110,14 @@ def execute(
         "realtime": realtime,
         "speed": speed,
     }
+    if cfg.refine.enabled:
+        fit = pipe.refine_depths(cfg.refine)
+        if fit is not None:
+            extra["depth_refine"] = {
+                "pairs": fit.pairs,
+                "median_residual_before": fit.residual_before,
+                "median_residual_after": fit.residual_after,
+            }
     cloud = pipe.point_cloud()
     fallback = acoustic_fallback(cloud, pipe, grid, ds, cfg)
     paths = write_outputs(out, pipe, extra=extra, wall_s=wall, cloud=cloud, fallback=fallback)

@@ -16,6 +16,7 @@ import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
 from sonar_mast3r.errors import ConfigError
+from sonar_mast3r.fusion.refine import DepthRefineConfig
 from sonar_mast3r.optical.rectify import RectifyConfig
 
 if TYPE_CHECKING:
@@ -183,6 +184,7 @@ class FusionConfig(_Cfg):
     keyframes: KeyframeConfig = Field(default_factory=KeyframeConfig)
     rectify: RectifyConfig = Field(default_factory=RectifyConfig)
     fallback: FallbackConfig = Field(default_factory=FallbackConfig)
+    refine: DepthRefineConfig = Field(default_factory=DepthRefineConfig)
     seed: int = 0
 
     def setup(

@@ -41,6 +41,13 @@ from sonar_mast3r.fusion.config import FusionConfig
 from sonar_mast3r.fusion.graph import Factor, FactorGraph, GraphNode, GraphParams, align_poses
 from sonar_mast3r.fusion.keyframes import FrameState, KeyframeMap
 from sonar_mast3r.fusion.matching import MatchingParams, match, stride_queries
+from sonar_mast3r.fusion.refine import (
+    DepthRefineConfig,
+    KeyframeDepths,
+    RefineResult,
+    apply_distortion,
+    fit_distortions,
+)
 from sonar_mast3r.fusion.scale import ransac_scale, refine_scale
 from sonar_mast3r.io.camera import CameraFrame, CameraModel, PinholeCamera
 from sonar_mast3r.io.poses import invert_pose, validate_pose
@@ -678,6 +685,46 @@ class Pipeline:
         if not pts:
             return np.zeros((0, 3), np.float32), np.zeros((0, 3), np.uint8), np.zeros(0, np.int32)
         return np.concatenate(pts), np.concatenate(cols), np.concatenate(ids)
+
+    def refine_depths(self, cfg: DepthRefineConfig | None = None) -> RefineResult | None:
+        """Fit and apply the keyframes' depth distortions for consistency (``fusion.refine``).
+
+        Each keyframe's canonical pointmap is rescaled along its pixel rays in place, so
+        :meth:`point_cloud` and the run files carry the corrected depths. Returns the fit, or
+        None with fewer than two keyframes.
+        """
+        cfg = cfg or self.config.refine
+        kfs = self.map.keyframes
+        if len(kfs) < 2:
+            return None
+        H, W = self.H, self.W
+        zs, valid, moved, Rs, ts = [], [], [], [], []
+        for kf in kfs:
+            T = self.world_pose(kf.keyframe_id).double()  # type: ignore[arg-type]
+            M, s = sim3.matrix(T), sim3.scale(T)
+            X = kf.X.reshape(H, W, 3).double()
+            z = X[..., 2] * s
+            has_depth = torch.isfinite(X).all(-1) & (z > cfg.min_depth)
+            zs.append(torch.where(has_depth, z, torch.ones_like(z)))
+            valid.append(has_depth & (kf.C_mean.reshape(H, W) > cfg.conf))
+            moved.append(has_depth)
+            Rs.append(M[:3, :3] / s)
+            ts.append(M[:3, 3])
+        kd = KeyframeDepths(
+            torch.stack(zs),
+            torch.stack(valid),
+            torch.stack(Rs),
+            torch.stack(ts),
+            torch.as_tensor(self.camera.K, dtype=torch.float64, device=self.device),
+        )
+        res = fit_distortions(kd, cfg)
+        z2 = apply_distortion(kd.z, kd.K, res.theta)
+        for k, kf in enumerate(kfs):
+            # every finite pixel moves along its ray, confident or not (one model per keyframe)
+            ratio = torch.where(moved[k] & (z2[k] > 0), z2[k] / kd.z[k], torch.ones_like(z2[k]))
+            X = kf.X.reshape(H, W, 3)
+            kf.X = (X * ratio[..., None].to(X.dtype)).reshape(kf.X.shape)
+        return res
 
     def seen_through(
         self, points: np.ndarray, margin: float, conf: float | None = None
