@@ -71,8 +71,12 @@ class PinholeCamera:
         """The same camera for an image resized to ``width`` x ``height`` (pixel-centre aware)."""
         sx, sy = width / self.width, height / self.height
         return PinholeCamera(
-            width, height, self.fx * sx, self.fy * sy,
-            (self.cx + 0.5) * sx - 0.5, (self.cy + 0.5) * sy - 0.5,
+            width,
+            height,
+            self.fx * sx,
+            self.fy * sy,
+            (self.cx + 0.5) * sx - 0.5,
+            (self.cy + 0.5) * sy - 0.5,
         )
 
     def cropped(self, left: int, top: int, width: int, height: int) -> PinholeCamera:
@@ -156,8 +160,13 @@ class FisheyeCamera:
         """The same camera for an image resized to ``width`` x ``height`` (pixel-centre aware)."""
         sx, sy = width / self.width, height / self.height
         return replace(
-            self, width=width, height=height, fx=self.fx * sx, fy=self.fy * sy,
-            cx=(self.cx + 0.5) * sx - 0.5, cy=(self.cy + 0.5) * sy - 0.5,
+            self,
+            width=width,
+            height=height,
+            fx=self.fx * sx,
+            fy=self.fy * sy,
+            cx=(self.cx + 0.5) * sx - 0.5,
+            cy=(self.cy + 0.5) * sy - 0.5,
         )
 
 
@@ -189,6 +198,9 @@ def _pixel_grid(width: int, height: int, device, dtype) -> torch.Tensor:
 
 
 def _in_image(uv: torch.Tensor, width: int, height: int) -> torch.Tensor:
-    return (uv[..., 0] >= -0.5) & (uv[..., 0] < width - 0.5) & (uv[..., 1] >= -0.5) & (
-        uv[..., 1] < height - 0.5
+    return (
+        (uv[..., 0] >= -0.5)
+        & (uv[..., 0] < width - 0.5)
+        & (uv[..., 1] >= -0.5)
+        & (uv[..., 1] < height - 0.5)
     )
