@@ -48,6 +48,18 @@ def test_not_detected_when_too_few_points(toy_gt):
     assert d["n_detected"] == 0 and d["objects"][0]["measured"] is None
 
 
+def _surface_points(ground, n_ground: int, obj_mesh, n_obj: int = 60_000) -> np.ndarray:
+    """Area samples of a floor mesh and an object mesh, stacked (fixed seeds)."""
+    import trimesh
+
+    return np.vstack(
+        [
+            trimesh.sample.sample_surface(ground, n_ground, seed=1)[0],
+            trimesh.sample.sample_surface(obj_mesh, n_obj, seed=2)[0],
+        ]
+    )
+
+
 def test_bumpy_floor_is_removed_with_its_heightfield():
     """A gravel-like floor rising 2 cm around a brick: the plane rule (z < 1 cm) counts the
     floor as brick; the true heightfield gives the brick's length."""
@@ -69,12 +81,7 @@ def test_bumpy_floor_is_removed_with_its_heightfield():
     brick = trimesh.creation.box(extents=(0.20, 0.10, 0.06))
     brick.apply_translation((0.0, 0.0, 0.02 + 0.03))  # resting on the highest point under it
     rng = np.random.default_rng(0)
-    pts = np.vstack(
-        [
-            trimesh.sample.sample_surface(ground, 200_000, seed=1)[0],
-            trimesh.sample.sample_surface(brick, 60_000, seed=2)[0],
-        ]
-    ) + rng.normal(0, 0.0005, (260_000, 3))
+    pts = _surface_points(ground, 200_000, brick) + rng.normal(0, 0.0005, (260_000, 3))
     obj = ObjectTruth(
         "brick",
         0.20,
@@ -107,12 +114,7 @@ def test_noisy_floor_raises_the_clearance():
     )
     box = trimesh.creation.box(extents=(0.30, 0.12, 0.08))
     box.apply_translation((0.0, 0.0, 0.04))
-    pts = np.vstack(
-        [
-            trimesh.sample.sample_surface(ground, 300_000, seed=1)[0],
-            trimesh.sample.sample_surface(box, 60_000, seed=2)[0],
-        ]
-    )
+    pts = _surface_points(ground, 300_000, box)
     pts = pts[pts[:, 2] > -1e-9]  # no underside: a camera sees what faces it
     rng = np.random.default_rng(3)
     pts[:, 2] += rng.normal(0.0, 0.01, len(pts))

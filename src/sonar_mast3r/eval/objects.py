@@ -157,14 +157,26 @@ def _size_axis(obj: ObjectTruth) -> int:
     return int(obj.size_axis) if obj.size_axis is not None else int(np.argmax(obj.extents))
 
 
-def above_floor(
+def height_above_floor(
     points: np.ndarray, cfg: ObjectSizeConfig, floor: FloorHeightfield | None = None
 ) -> np.ndarray:
-    """Boolean mask (N,) of points at least ``floor_clearance`` above the floor (the true
-    heightfield if given, else the plane ``floor_z``)."""
+    """Heights (N,) [m] of points (N, 3) above the floor: the true heightfield if given, else
+    the plane ``floor_z``."""
     p = np.asarray(points)
     base = cfg.floor_z if floor is None else floor.sample(p[:, 0], p[:, 1])
-    return p[:, 2] >= base + cfg.floor_clearance
+    return p[:, 2] - base
+
+
+def above_floor(
+    points: np.ndarray,
+    cfg: ObjectSizeConfig,
+    floor: FloorHeightfield | None = None,
+    clearance: float | None = None,
+) -> np.ndarray:
+    """Boolean mask (N,) of points at least ``clearance`` (default ``floor_clearance``) above
+    the floor (:func:`height_above_floor`)."""
+    c = cfg.floor_clearance if clearance is None else clearance
+    return height_above_floor(points, cfg, floor) >= c
 
 
 def floor_noise(
@@ -185,9 +197,7 @@ def floor_noise(
     sel = points_in_obb(p, obj, cfg.margin + cfg.floor_ring) & ~points_in_obb(p, obj, cfg.margin)
     for o in objects:
         sel[sel] = ~points_in_obb(p[sel], o, cfg.margin)
-    p = p[sel]
-    base = cfg.floor_z if floor is None else floor.sample(p[:, 0], p[:, 1])
-    r = p[:, 2] - base
+    r = height_above_floor(p[sel], cfg, floor)
     r = r[np.abs(r) < 0.15]  # other structures, not floor
     if len(r) < cfg.floor_ring_min_points:
         return None
@@ -219,9 +229,7 @@ def object_points(
     pts = np.asarray(points, dtype=np.float64).reshape(-1, 3)
     pts = pts[np.all(np.isfinite(pts), axis=1)]
     sel = points_in_obb(pts, obj, cfg.margin)
-    if clearance is not None:
-        cfg = cfg.model_copy(update={"floor_clearance": clearance})
-    sel[sel] = above_floor(pts[sel], cfg, floor)
+    sel[sel] = above_floor(pts[sel], cfg, floor, clearance)
     sel_pts = _radius_filter(pts[sel], cfg.outlier_radius, cfg.outlier_min_neighbors)
     return (sel_pts - obj.center) @ np.asarray(obj.rotation)
 

@@ -71,6 +71,7 @@ class RefineResult:
     residual_before: float
     """Median |residual| [1/m] over all correspondences before the fit."""
     residual_after: float
+    """The same at the fit's last linearisation point (before its final step)."""
     pairs: int
     """Keyframe pairs with at least ``min_overlap`` correspondences."""
 
@@ -87,17 +88,16 @@ def _normalised(K: torch.Tensor, H: int, W: int) -> tuple[torch.Tensor, torch.Te
 def distorted_inverse_depth(
     rho: torch.Tensor, x: torch.Tensor, y: torch.Tensor, theta: torch.Tensor
 ) -> torch.Tensor:
-    """``(1 + a) rho + b + c x + d y`` for one keyframe's ``theta = (a, b, c, d)``."""
+    """``(1 + a) rho + b + c x + d y`` for ``theta = (a, b, c, d)`` along its first axis (one
+    keyframe's (4,), or (4, N, 1, 1) against (N, H, W) inverse depths)."""
     return (1 + theta[0]) * rho + theta[1] + theta[2] * x + theta[3] * y
 
 
 def apply_distortion(z: torch.Tensor, K: torch.Tensor, theta: torch.Tensor) -> torch.Tensor:
     """Corrected depth (N, H, W) from depth ``z`` (N, H, W) and ``theta`` (N, 4)."""
-    N, H, W = z.shape
+    _, H, W = z.shape
     x, y = _normalised(K, H, W)
-    rho = 1.0 / z
-    out = torch.stack([distorted_inverse_depth(rho[k], x, y, theta[k]) for k in range(N)])
-    return 1.0 / out
+    return 1.0 / distorted_inverse_depth(1.0 / z, x, y, theta.T[..., None, None])
 
 
 def fit_distortions(kd: KeyframeDepths, cfg: DepthRefineConfig | None = None) -> RefineResult:
@@ -125,6 +125,8 @@ def fit_distortions(kd: KeyframeDepths, cfg: DepthRefineConfig | None = None) ->
     # partners[a]: the keyframes a's points are compared with; the first iteration tries all,
     # then each keyframe keeps its max_partners best-overlapping ones (cost linear in N)
     partners: list[list[int]] = [[b for b in range(N) if b != a] for a in range(N)]
+    # gauge: (1/N) sum_k theta_k = 0, as a quadratic penalty on the mean
+    M = torch.kron(torch.ones(N, N, dtype=dt, device=dev), torch.eye(4, dtype=dt, device=dev))
     for it in range(cfg.iterations):
         overlap: list[list[tuple[int, int]]] = [[] for _ in range(N)]
         Hm = torch.zeros(4 * N, 4 * N, dtype=dt, device=dev)
@@ -203,8 +205,6 @@ def fit_distortions(kd: KeyframeDepths, cfg: DepthRefineConfig | None = None) ->
         g /= n
         Hm += cfg.prior * torch.eye(4 * N, dtype=dt, device=dev)
         g += cfg.prior * theta.reshape(-1)
-        # gauge: (1/N) sum_k theta_k = 0, as a quadratic penalty on the mean
-        M = torch.kron(torch.ones(N, N, dtype=dt, device=dev), torch.eye(4, dtype=dt, device=dev))
         Hm += cfg.gauge * M / N**2
         g += cfg.gauge * (M @ theta.reshape(-1)) / N**2
         step = torch.linalg.solve(Hm, -g)
