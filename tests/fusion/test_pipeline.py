@@ -163,3 +163,24 @@ def test_short_components_borrow_the_scale_of_the_long_ones() -> None:
     pipe._realign()
     for c in ext:
         assert float(sim3.scale(pipe.map.alignment[c])) == pytest.approx(1.0, abs=1e-12)
+
+
+def test_arm_world_poses_keep_the_arm_pose_and_the_graph_scale() -> None:
+    from sonar_mast3r.fusion import sim3
+
+    pipe, ds = build()
+    run_offline(pipe, ds.optical.frames)
+    aligned = {k.keyframe_id: pipe.world_pose(k.keyframe_id) for k in pipe.map.keyframes}
+    pts_aligned = pipe.point_cloud()[0]
+    pipe.config.graph.world_poses = "arm"
+    for kf in pipe.map.keyframes:
+        T = pipe.world_pose(kf.keyframe_id)
+        M = sim3.matrix(T).cpu().numpy()
+        s = float(sim3.scale(T))
+        assert s == pytest.approx(float(sim3.scale(aligned[kf.keyframe_id])), rel=1e-12)
+        np.testing.assert_allclose(M[:3, :3] / s, kf.T_WC[:3, :3], atol=1e-9)
+        np.testing.assert_allclose(M[:3, 3], kf.T_WC[:3, 3], atol=1e-9)
+    # the map follows the world poses, and they differ by no more than the arm's noise
+    pts_arm = pipe.point_cloud()[0]
+    assert pts_arm.shape == pts_aligned.shape
+    assert 0 < float(np.median(np.linalg.norm(pts_arm - pts_aligned, axis=1))) < 0.02

@@ -118,6 +118,11 @@ class GraphConfig(_Cfg):
     block_dtype: Literal["float32", "float64"] = Field(
         "float32", description="per-point residuals and Jacobians (the system is float64)"
     )
+    world_poses: Literal["aligned", "arm"] = Field(
+        "aligned",
+        description="aligned: X_c T̃_k, the optimised keyframes aligned to the arm (the paper); "
+        "arm: the arm's rotation and camera centre with the scale of X_c T̃_k",
+    )
     align_with_scale: bool = Field(
         False, description="X as Sim(3) (arm sets the scale) instead of rigid (sonar sets it)"
     )

@@ -665,8 +665,19 @@ class Pipeline:
 
     # ------------------------------------------------------------------ products
     def world_pose(self, kid: int) -> torch.Tensor:
-        """Final camera-to-world Sim(3) (8,) of keyframe ``kid``: ``X_c · T̃_k``."""
-        return sim3.mul(self.map.alignment[self.map.component_of[kid]], self.map.poses[kid])
+        """Final camera-to-world Sim(3) (8,) of keyframe ``kid``: ``X_c · T̃_k``, or with
+        ``graph.world_poses: arm`` the arm's pose of the keyframe with that scale.
+
+        Why ``arm``: the ray factors hold the keyframes' pointmaps together but let their
+        rotations drift along a chain (degrees over a pass, where the arm is good to a few
+        tenths), and one ``X`` per component cannot undo a drift; the scale, which the arm
+        cannot give, stays the graph's (docs/fusion.md, "World poses").
+        """
+        T = sim3.mul(self.map.alignment[self.map.component_of[kid]], self.map.poses[kid])
+        if self.config.graph.world_poses == "arm":
+            T_arm = torch.as_tensor(self.map.keyframes[kid].T_WC, device=T.device)
+            T = torch.cat((sim3.from_matrix(T_arm).to(T.dtype)[:7], T[7:]))
+        return T
 
     def point_cloud(self, conf: float | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Metric map: points (M, 3) float32 world, colours (M, 3) uint8, keyframe id (M,)."""
