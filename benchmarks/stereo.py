@@ -205,6 +205,9 @@ def main() -> None:
     ap.add_argument(
         "--finest-scale", type=int, default=None, help="DIS finest pyramid level (0: full res)"
     )
+    ap.add_argument(
+        "--smoothness", type=float, default=None, help="DIS variational refinement alpha"
+    )
     ap.add_argument("--sim", type=Path, default=None, help="accuracy on simulated A..H in DIR")
     ap.add_argument("--frames", type=int, default=120, help="camera frames to simulate")
     ap.add_argument("--objects", default="rock", help="objects the camera pass visits (a,b)")
@@ -221,6 +224,8 @@ def main() -> None:
         over["flow_scale"] = args.flow_scale
     if args.finest_scale is not None:
         over["flow_finest_scale"] = args.finest_scale
+    if args.smoothness is not None:
+        over["flow_smoothness"] = args.smoothness
     cfg = StereoConfig(**over)
     out: dict = {"config": cfg.model_dump(mode="json"), "threads": args.threads}
     if args.sim is None:
@@ -228,7 +233,8 @@ def main() -> None:
         out["speed"] = s
         print(
             f"stereo backend, {W}x{H}, {args.threads} threads, DIS {cfg.flow_preset}, "
-            f"flow scale {cfg.flow_scale}, finest scale {cfg.flow_finest_scale}"
+            f"flow scale {cfg.flow_scale}, finest scale {cfg.flow_finest_scale}, "
+            f"smoothness {cfg.flow_smoothness}"
         )
         for key in ("encode", "predict_encoded", "track", "pair"):
             wall, cpu, cmin = (s[key + k] * 1e3 for k in ("_s", "_cpu_s", "_cpu_min_s"))

@@ -325,3 +325,18 @@ def test_full_resolution_flow_option(pair):
     assert np.median(_rel_depth_error(p.X_ii[0], depth_i)[conf]) < 0.02
     with pytest.raises(ValueError):
         StereoConfig(flow_finest_scale=-1)
+
+
+def test_flow_smoothness_option(pair):
+    """flow_smoothness sets DIS's variational refinement alpha (None: the preset's); the
+    textured plane's depth stays right with a weaker smoothness term."""
+    assert StereoConfig().setup()._flow_engine().getVariationalRefinementAlpha() == 20.0
+    sharp = StereoConfig(flow_smoothness=5.0).setup()
+    assert sharp._flow_engine().getVariationalRefinementAlpha() == 5.0
+    img_i, img_j, depth_i, _, T_ij = pair
+    p = _predict(sharp, img_i, img_j, T_ij)
+    conf = p.C_i[0].numpy() > 2.0
+    assert conf.mean() > 0.8
+    assert np.median(_rel_depth_error(p.X_ii[0], depth_i)[conf]) < 0.02
+    with pytest.raises(ValueError):
+        StereoConfig(flow_smoothness=0.0)

@@ -67,6 +67,9 @@ class StereoConfig(BaseModel):
     flow_finest_scale: int | None = Field(None, ge=0, le=4)
     """Finest pyramid level DIS refines to (0: the flow image's own resolution, 1: half of it;
     ``None``: the preset's, 1 for ``medium``)."""
+    flow_smoothness: float | None = Field(None, gt=0.0)
+    """Weight of DIS's variational refinement smoothness term (OpenCV's ``alpha``; ``None``:
+    the preset's, 20 for ``medium``). Lower keeps depth edges sharper at object boundaries."""
     flow_prior_depth: float | None = Field(0.6, gt=0.0)
     """Depth [m] of the fronto-parallel plane whose homography pre-warps the second image
     before flow (typical standoff; ``None``: rotation only). Guides DIS through large,
@@ -644,6 +647,8 @@ class StereoModel(PointmapModel):
             self._dis = cv2.DISOpticalFlow_create(_DIS_PRESETS[self.config.flow_preset])
             if self.config.flow_finest_scale is not None:
                 self._dis.setFinestScale(self.config.flow_finest_scale)
+            if self.config.flow_smoothness is not None:
+                self._dis.setVariationalRefinementAlpha(self.config.flow_smoothness)
         return self._dis
 
     def _flow_size(self, H: int, W: int) -> tuple[int, int]:
