@@ -311,32 +311,25 @@ def test_flat_images_give_floor_outputs(model, pair):
     assert torch.allclose(p.D_i.norm(dim=-1), torch.ones(1, H, W), atol=1e-5)
 
 
-def test_full_resolution_flow_option(pair):
-    """flow_finest_scale: 0 refines DIS at the flow image's resolution (the preset stops one
-    level above); the textured plane's depth stays right."""
-    default = StereoConfig().setup()
-    assert default._flow_engine().getFinestScale() == 1  # DIS medium's own level
-    full = StereoConfig(flow_finest_scale=0).setup()
-    assert full._flow_engine().getFinestScale() == 0
+@pytest.mark.parametrize(
+    ("field", "value", "getter", "preset_value", "bad"),
+    [
+        # 0 refines DIS at the flow image's resolution (medium stops one level above)
+        ("flow_finest_scale", 0, "getFinestScale", 1, -1),
+        # a weaker variational smoothness term than medium's
+        ("flow_smoothness", 5.0, "getVariationalRefinementAlpha", 20.0, 0.0),
+    ],
+)
+def test_dis_options(pair, field, value, getter, preset_value, bad):
+    """The DIS options reach OpenCV (None keeps the preset's value); the textured plane's depth
+    stays right with them."""
+    assert getattr(StereoConfig().setup()._flow_engine(), getter)() == preset_value
+    model = StereoConfig(**{field: value}).setup()
+    assert getattr(model._flow_engine(), getter)() == value
     img_i, img_j, depth_i, _, T_ij = pair
-    p = _predict(full, img_i, img_j, T_ij)
+    p = _predict(model, img_i, img_j, T_ij)
     conf = p.C_i[0].numpy() > 2.0
     assert conf.mean() > 0.8
     assert np.median(_rel_depth_error(p.X_ii[0], depth_i)[conf]) < 0.02
     with pytest.raises(ValueError):
-        StereoConfig(flow_finest_scale=-1)
-
-
-def test_flow_smoothness_option(pair):
-    """flow_smoothness sets DIS's variational refinement alpha (None: the preset's); the
-    textured plane's depth stays right with a weaker smoothness term."""
-    assert StereoConfig().setup()._flow_engine().getVariationalRefinementAlpha() == 20.0
-    sharp = StereoConfig(flow_smoothness=5.0).setup()
-    assert sharp._flow_engine().getVariationalRefinementAlpha() == 5.0
-    img_i, img_j, depth_i, _, T_ij = pair
-    p = _predict(sharp, img_i, img_j, T_ij)
-    conf = p.C_i[0].numpy() > 2.0
-    assert conf.mean() > 0.8
-    assert np.median(_rel_depth_error(p.X_ii[0], depth_i)[conf]) < 0.02
-    with pytest.raises(ValueError):
-        StereoConfig(flow_smoothness=0.0)
+        StereoConfig(**{field: bad})
