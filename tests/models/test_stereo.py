@@ -287,7 +287,7 @@ def test_config_preset_and_errors(tmp_path):
 
     assert load_stereo_config(default_config_path()) == StereoConfig()
     fast = load_stereo_config(default_config_path().with_name("stereo_fast.yaml"))
-    assert fast == StereoConfig(flow_preset="fast")
+    assert fast == StereoConfig(flow_preset="fast", flow_smoothness=None)
     bad = tmp_path / "bad.yaml"
     bad.write_text("flow_preset: slowest\n")
     with pytest.raises(ConfigError, match="flow_preset"):
@@ -316,14 +316,15 @@ def test_flat_images_give_floor_outputs(model, pair):
     [
         # 0 refines DIS at the flow image's resolution (medium stops one level above)
         ("flow_finest_scale", 0, "getFinestScale", 1, -1),
-        # a weaker variational smoothness term than medium's
+        # medium's own variational smoothness (the default is a weaker 5)
         ("flow_smoothness", 5.0, "getVariationalRefinementAlpha", 20.0, 0.0),
     ],
 )
 def test_dis_options(pair, field, value, getter, preset_value, bad):
     """The DIS options reach OpenCV (None keeps the preset's value); the textured plane's depth
     stays right with them."""
-    assert getattr(StereoConfig().setup()._flow_engine(), getter)() == preset_value
+    preset = StereoConfig(**{field: None}).setup()
+    assert getattr(preset._flow_engine(), getter)() == preset_value
     model = StereoConfig(**{field: value}).setup()
     assert getattr(model._flow_engine(), getter)() == value
     img_i, img_j, depth_i, _, T_ij = pair

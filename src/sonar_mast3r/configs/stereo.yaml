@@ -4,7 +4,7 @@ flow_preset: medium          # DIS optical flow preset: ultrafast | fast | mediu
 flow_scale: 0.5            # flow and geometry at half resolution, upsampled to the image
 flow_min_width: 256        # ... but at least 256 px wide (or the image's width)
 flow_finest_scale: null    # DIS finest pyramid level (0: full flow resolution; null: the preset's, 1)
-flow_smoothness: null      # DIS variational refinement alpha (null: the preset's, 20); lower = sharper edges
+flow_smoothness: 5.0       # DIS variational refinement alpha (null: the preset's, 20); lower = sharper edges
 flow_prior_depth: 0.6      # [m] plane whose homography pre-warps image j before flow (null: rotation only)
 flow_normalize: true       # stretch 1-99 percentile to 0..255 before flow
 desc_scales:               # descriptor scales [Gaussian sigma px, tap spacing px]; d = 8 per scale

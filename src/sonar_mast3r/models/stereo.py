@@ -67,9 +67,10 @@ class StereoConfig(BaseModel):
     flow_finest_scale: int | None = Field(None, ge=0, le=4)
     """Finest pyramid level DIS refines to (0: the flow image's own resolution, 1: half of it;
     ``None``: the preset's, 1 for ``medium``)."""
-    flow_smoothness: float | None = Field(None, gt=0.0)
+    flow_smoothness: float | None = Field(5.0, gt=0.0)
     """Weight of DIS's variational refinement smoothness term (OpenCV's ``alpha``; ``None``:
-    the preset's, 20 for ``medium``). Lower keeps depth edges sharper at object boundaries."""
+    the preset's, 20 for ``medium``). Lower keeps depth edges sharper at object boundaries;
+    5 measured better than 20 on the turbidity benchmark (docs/stereo.md)."""
     flow_prior_depth: float | None = Field(0.6, gt=0.0)
     """Depth [m] of the fronto-parallel plane whose homography pre-warps the second image
     before flow (typical standoff; ``None``: rotation only). Guides DIS through large,
