@@ -48,6 +48,16 @@ def test_not_detected_when_too_few_points(toy_gt):
     assert d["n_detected"] == 0 and d["objects"][0]["measured"] is None
 
 
+def _box_truth(name: str, extents, centre=(0.0, 0.0, 0.0)):
+    """An axis-aligned box object whose size is its longest extent (the first one here)."""
+    from sonar_mast3r.io.dataset import ObjectTruth
+
+    ext = np.asarray(extents, dtype=float)
+    return ObjectTruth(
+        name, float(ext[0]), "obb_max_extent", np.asarray(centre, float), np.eye(3), ext
+    )
+
+
 def _surface_points(ground, n_ground: int, obj_mesh, n_obj: int = 60_000) -> np.ndarray:
     """Area samples of a floor mesh and an object mesh, stacked (fixed seeds)."""
     import trimesh
@@ -65,7 +75,7 @@ def test_bumpy_floor_is_removed_with_its_heightfield():
     floor as brick; the true heightfield gives the brick's length."""
     import trimesh
 
-    from sonar_mast3r.io.dataset import FloorHeightfield, ObjectTruth
+    from sonar_mast3r.io.dataset import FloorHeightfield
 
     xs = ys = np.linspace(-0.4, 0.4, 161)
     X, Y = np.meshgrid(xs, ys)
@@ -82,14 +92,7 @@ def test_bumpy_floor_is_removed_with_its_heightfield():
     brick.apply_translation((0.0, 0.0, 0.02 + 0.03))  # resting on the highest point under it
     rng = np.random.default_rng(0)
     pts = _surface_points(ground, 200_000, brick) + rng.normal(0, 0.0005, (260_000, 3))
-    obj = ObjectTruth(
-        "brick",
-        0.20,
-        "obb_max_extent",
-        np.array([0, 0, 0.05]),
-        np.eye(3),
-        np.array([0.20, 0.10, 0.06]),
-    )
+    obj = _box_truth("brick", (0.20, 0.10, 0.06), (0, 0, 0.05))
     fixed = ObjectSizeConfig(floor_noise_k=0.0)  # the spec's fixed 1 cm clearance
     plane = size_table(pts, [obj], fixed).rows[0]
     true_floor = size_table(pts, [obj], fixed, floor=floor).rows[0]
@@ -107,8 +110,6 @@ def test_noisy_floor_raises_the_clearance():
     the fixed 1 cm clearance; the clearance read from the ring around the box keeps the size."""
     import trimesh
 
-    from sonar_mast3r.io.dataset import ObjectTruth
-
     ground = trimesh.Trimesh(
         [[-0.5, -0.5, 0], [0.5, -0.5, 0], [0.5, 0.5, 0], [-0.5, 0.5, 0]], [[0, 1, 2], [0, 2, 3]]
     )
@@ -118,14 +119,7 @@ def test_noisy_floor_raises_the_clearance():
     pts = pts[pts[:, 2] > -1e-9]  # no underside: a camera sees what faces it
     rng = np.random.default_rng(3)
     pts[:, 2] += rng.normal(0.0, 0.01, len(pts))
-    obj = ObjectTruth(
-        "box",
-        0.30,
-        "obb_max_extent",
-        np.array([0, 0, 0.04]),
-        np.eye(3),
-        np.array([0.30, 0.12, 0.08]),
-    )
+    obj = _box_truth("box", (0.30, 0.12, 0.08), (0, 0, 0.04))
     fixed = size_table(pts, [obj], ObjectSizeConfig(floor_noise_k=0.0)).rows[0]
     table = size_table(pts, [obj])
     row = table.rows[0]
@@ -139,18 +133,13 @@ def test_noisy_floor_raises_the_clearance():
 
 def test_clearance_never_removes_the_object():
     from sonar_mast3r.eval.objects import floor_clearance
-    from sonar_mast3r.io.dataset import ObjectTruth
 
-    flat = ObjectTruth(
-        "net", 0.36, "obb_max_extent", np.zeros(3), np.eye(3), np.array([0.36, 0.33, 0.03])
-    )
+    flat = _box_truth("net", (0.36, 0.33, 0.03))
     cfg = ObjectSizeConfig()
     assert floor_clearance(flat, cfg, (0.0, 0.05, 1000)) == pytest.approx(0.015)
     assert floor_clearance(flat, cfg, (0.0, 0.001, 1000)) == pytest.approx(0.01)
     assert floor_clearance(flat, cfg, None) == pytest.approx(0.01)
     # the cap never lowers the spec's 1 cm on an object thinner than 2 cm
-    thin = ObjectTruth(
-        "sheet", 0.3, "obb_max_extent", np.zeros(3), np.eye(3), np.array([0.3, 0.2, 0.012])
-    )
+    thin = _box_truth("sheet", (0.3, 0.2, 0.012))
     assert floor_clearance(thin, cfg, (0.0, 0.05, 1000)) == pytest.approx(0.01)
     assert floor_clearance(flat, ObjectSizeConfig(floor_noise_k=0), (0.0, 0.05, 1000)) == 0.01
