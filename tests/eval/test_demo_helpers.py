@@ -29,3 +29,23 @@ def test_stereo_runs_at_the_camera_resolution(tmp_path):
         cfg.matching.query_stride == load_fusion_config("fusion_realtime_cpu").matching.query_stride
     )
     assert fusion_config_file(tmp_path, "mast3r", "fusion", 256, 192) == "fusion"
+
+
+def test_stereo_config_reaches_the_backend_and_is_checked_early(tmp_path):
+    from sonar_mast3r.cli.run import build_backend
+    from sonar_mast3r.eval.demo import check_stereo_config
+
+    assert build_backend("stereo", None, "cpu").config.flow_preset == "medium"
+    assert build_backend("stereo", None, "cpu", "stereo_fast").config.flow_preset == "fast"
+    mine = tmp_path / "mine.yaml"
+    mine.write_text("flow_smoothness: 3.0\n")
+    assert build_backend("stereo", None, "cpu", mine).config.flow_smoothness == 3.0
+    with pytest.raises(ConfigError, match="stereo backend"):
+        build_backend("mast3r", tmp_path / "w.safetensors", "cpu", "stereo_fast")
+    # The demo and the benchmark read it before they simulate anything.
+    check_stereo_config("stereo", None)
+    mine.write_text("flow_smoothnes: 3.0\n")
+    with pytest.raises(ConfigError, match="flow_smoothnes"):
+        check_stereo_config("stereo", mine)
+    with pytest.raises(ConfigError, match="stereo backend only"):
+        check_stereo_config("mast3r", "stereo_fast")

@@ -286,8 +286,12 @@ def test_config_preset_and_errors(tmp_path):
     from sonar_mast3r.models.stereo import default_config_path
 
     assert load_stereo_config(default_config_path()) == StereoConfig()
+    assert load_stereo_config() == StereoConfig()
     fast = load_stereo_config(default_config_path().with_name("stereo_fast.yaml"))
     assert fast == StereoConfig(flow_preset="fast", flow_smoothness=None)
+    assert load_stereo_config("stereo_fast") == fast  # a packaged preset by name
+    with pytest.raises(ConfigError, match="cannot read"):
+        load_stereo_config("stereo_slowest")
     bad = tmp_path / "bad.yaml"
     bad.write_text("flow_preset: slowest\n")
     with pytest.raises(ConfigError, match="flow_preset"):

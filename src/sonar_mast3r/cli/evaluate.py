@@ -115,6 +115,9 @@ def benchmark_turbidity(
     out: Path = typer.Option(..., "--out", "-o", help="Folder for datasets, runs and the table."),
     backend: str = typer.Option("stereo", help="Pointmap backend: stereo or mast3r."),
     checkpoint: Path | None = typer.Option(None, help="MASt3R weights (with --backend mast3r)."),
+    stereo_config: str | None = typer.Option(
+        None, help="Stereo backend YAML or preset (stereo, stereo_fast; with --backend stereo)."
+    ),
     seed: int = typer.Option(0, help="Simulator seed."),
     presets: str = typer.Option("ABCDEFGH", help="Turbidity presets to run (letters A..H)."),
     quick: bool = typer.Option(
@@ -136,6 +139,7 @@ def benchmark_turbidity(
     cfg = BenchmarkConfig(
         backend=backend,
         checkpoint=checkpoint,
+        stereo_config=stereo_config,
         seed=seed,
         presets=tuple(presets.upper()),
         quick=quick,
@@ -151,6 +155,9 @@ def demo(
     ),
     checkpoint: Path | None = typer.Option(
         None, help="MASt3R weights (default: $SONAR_MAST3R_CHECKPOINT when set)."
+    ),
+    stereo_config: str | None = typer.Option(
+        None, help="Stereo backend YAML or preset (stereo, stereo_fast; default: stereo)."
     ),
     ntu: float = typer.Option(2.61, help="Turbidity of the simulated water (preset C)."),
     seed: int = typer.Option(0, help="Simulator seed."),
@@ -173,6 +180,7 @@ def demo(
         DemoConfig(
             backend=backend,
             checkpoint=checkpoint,
+            stereo_config=stereo_config,
             ntu=ntu,
             seed=seed,
             device=device,

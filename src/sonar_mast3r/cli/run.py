@@ -18,11 +18,19 @@ def register(app: typer.Typer) -> None:
     app.command("run")(run)
 
 
-def build_backend(name: str, checkpoint: Path | None, device: str) -> Any:
-    """The pointmap backend named on the command line (``mast3r`` or ``stereo``)."""
+def build_backend(
+    name: str, checkpoint: Path | None, device: str, stereo_config: str | Path | None = None
+) -> Any:
+    """The pointmap backend named on the command line (``mast3r`` or ``stereo``).
+
+    ``stereo_config``: the stereo backend's YAML file or packaged preset name (``stereo``,
+    ``stereo_fast``); None reads the packaged ``stereo.yaml``.
+    """
     from sonar_mast3r.errors import ConfigError
 
     if name == "mast3r":
+        if stereo_config is not None:
+            raise ConfigError("--stereo-config applies to the stereo backend, not mast3r")
         if checkpoint is None:
             raise ConfigError(
                 "--backend mast3r needs --checkpoint PATH (MASt3R weights are not shipped; "
@@ -32,9 +40,9 @@ def build_backend(name: str, checkpoint: Path | None, device: str) -> Any:
 
         return Mast3rBackend.from_checkpoint(checkpoint, device=device)
     if name == "stereo":
-        from sonar_mast3r.models.stereo import StereoConfig
+        from sonar_mast3r.models.stereo import load_stereo_config
 
-        return StereoConfig().setup(device=device)
+        return load_stereo_config(stereo_config).setup(device=device)
     raise ConfigError(f"--backend must be 'mast3r' or 'stereo', got {name!r}")
 
 
@@ -61,6 +69,7 @@ def execute(
     out: Path,
     backend: str = "stereo",
     checkpoint: Path | None = None,
+    stereo_config: str | Path | None = None,
     acoustic: Path | None = None,
     config: str | None = None,
     realtime: bool = False,
@@ -88,7 +97,7 @@ def execute(
     if ds.optical is None or not ds.optical.frames:
         raise DatasetError(dataset, "no camera frames (optical pass) to fuse")
     grid = acoustic_grid(ds, acoustic, dev, progress)
-    model = build_backend(backend, checkpoint, dev)
+    model = build_backend(backend, checkpoint, dev, stereo_config)
     observer = None
     if viz:
         from sonar_mast3r.viz.rerun import RerunObserver
@@ -110,6 +119,9 @@ def execute(
         "realtime": realtime,
         "speed": speed,
     }
+    stereo_cfg = getattr(model, "config", None)
+    if backend == "stereo" and hasattr(stereo_cfg, "model_dump"):
+        extra["stereo"] = {"config": str(stereo_config or "stereo"), **stereo_cfg.model_dump()}
     if cfg.refine.enabled:
         fit = pipe.refine_depths(cfg.refine)
         if fit is not None:
@@ -183,6 +195,12 @@ def run(
     checkpoint: Path | None = typer.Option(
         None, "--checkpoint", help="MASt3R weights (.pth or .safetensors) for --backend mast3r."
     ),
+    stereo_config: str | None = typer.Option(
+        None,
+        "--stereo-config",
+        help="Stereo backend YAML (or a packaged preset name: stereo, stereo_fast); "
+        "default: the packaged stereo.yaml.",
+    ),
     acoustic: Path | None = typer.Option(
         None,
         "--acoustic",
@@ -192,8 +210,8 @@ def run(
     config: str | None = typer.Option(
         None,
         "--config",
-        help="Fusion YAML (or a packaged preset name: fusion, "
-        "fusion_realtime_cpu); default: the packaged fusion.yaml.",
+        help="Fusion YAML (or a packaged preset name: fusion, fusion_realtime_cpu, "
+        "fusion_stereo); default: fusion_stereo with --backend stereo, else fusion.",
     ),
     realtime: bool = typer.Option(
         False,
@@ -224,6 +242,7 @@ def run(
         out=out,
         backend=backend,
         checkpoint=checkpoint,
+        stereo_config=stereo_config,
         acoustic=acoustic,
         config=config,
         realtime=realtime,

@@ -29,6 +29,9 @@ class BenchmarkConfig(BaseModel):
 
     backend: Literal["stereo", "mast3r"] = "stereo"
     checkpoint: Path | None = None
+    stereo_config: str | None = Field(
+        None, description="stereo backend YAML or preset name (None: the packaged stereo.yaml)"
+    )
     seed: int = 0
     presets: tuple[str, ...] = tuple("ABCDEFGH")
     quick: bool = Field(False, description="the demo's scene (3 objects, 3 Hz camera)")
@@ -113,6 +116,7 @@ def run_turbidity_benchmark(cfg: BenchmarkConfig, out: str | Path) -> list[Row]:
     from sonar_mast3r.eval.demo import (
         DemoConfig,
         carve_config,
+        check_stereo_config,
         default_fusion_preset,
         fusion_config_file,
         make_backend,
@@ -135,6 +139,7 @@ def run_turbidity_benchmark(cfg: BenchmarkConfig, out: str | Path) -> list[Row]:
 
     console = Console()
     out = Path(out)
+    check_stereo_config(cfg.backend, cfg.stereo_config)
     out.mkdir(parents=True, exist_ok=True)
     device = resolve_device(cfg.device)
     if cfg.quick:
@@ -187,6 +192,7 @@ def run_turbidity_benchmark(cfg: BenchmarkConfig, out: str | Path) -> list[Row]:
                         backend=cfg.backend,
                         checkpoint=cfg.checkpoint,
                         device=device,
+                        stereo_config=cfg.stereo_config,
                         fusion_preset=fusion_file,
                     )
                     res = evaluate_run(load_run(run_dir), ds, prepared=prepared)
@@ -199,7 +205,7 @@ def run_turbidity_benchmark(cfg: BenchmarkConfig, out: str | Path) -> list[Row]:
                         note = f"scored once, at {acoustic_first}: the sonar does not see turbidity"
                     res = copy.deepcopy(acoustic_res)
                 else:
-                    model = make_backend(cfg.backend, cfg.checkpoint, device)
+                    model = make_backend(cfg.backend, cfg.checkpoint, device, cfg.stereo_config)
                     info = optical_only(
                         ds.optical.frames,
                         ds.optical.camera,

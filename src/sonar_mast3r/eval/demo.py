@@ -30,6 +30,9 @@ class DemoConfig(BaseModel):
 
     backend: Literal["auto", "stereo", "mast3r"] = "auto"
     checkpoint: Path | None = None
+    stereo_config: str | None = Field(
+        None, description="stereo backend YAML or preset name (None: the packaged stereo.yaml)"
+    )
     ntu: float = Field(2.61, ge=0, description="turbidity of the simulated water (preset C)")
     seed: int = 0
     device: str = "auto"
@@ -100,11 +103,25 @@ def resolve_backend(backend: str, checkpoint: Path | None) -> tuple[str, Path | 
     return backend, ckpt
 
 
-def make_backend(backend: str, checkpoint: Path | None, device):
+def make_backend(
+    backend: str, checkpoint: Path | None, device, stereo_config: str | Path | None = None
+):
     """The pointmap backend (the ``run`` command's choice: stereo, or MASt3R weights)."""
     from sonar_mast3r.cli.run import build_backend
 
-    return build_backend(backend, checkpoint, str(device))
+    return build_backend(backend, checkpoint, str(device), stereo_config)
+
+
+def check_stereo_config(backend: str, stereo_config: str | Path | None) -> None:
+    """Read the stereo backend's config now, so that a bad file or a stereo config given to
+    MASt3R fails before minutes of simulation, not after (:class:`ConfigError`)."""
+    from sonar_mast3r.errors import ConfigError
+    from sonar_mast3r.models.stereo import load_stereo_config
+
+    if backend == "stereo":
+        load_stereo_config(stereo_config)
+    elif stereo_config is not None:
+        raise ConfigError(f"a stereo config ({stereo_config}) applies to the stereo backend only")
 
 
 def default_fusion_preset(backend: str) -> str:
@@ -138,6 +155,7 @@ def run_fusion(
     backend: str,
     checkpoint: Path | None,
     device,
+    stereo_config: str | Path | None = None,
     fusion_preset: str | None = "fusion_realtime_cpu",
     rrd: Path | None = None,
     progress: bool = True,
@@ -152,6 +170,7 @@ def run_fusion(
         out=Path(out_dir),
         backend=backend,
         checkpoint=checkpoint,
+        stereo_config=stereo_config,
         acoustic=Path(grid_path),
         config=fusion_preset,
         viz=f"rrd:{rrd}" if rrd is not None else None,
@@ -176,9 +195,10 @@ def run_demo(cfg: DemoConfig, out: str | Path) -> dict:
 
     console = Console()
     out = Path(out)
+    backend, ckpt = resolve_backend(cfg.backend, cfg.checkpoint)
+    check_stereo_config(backend, cfg.stereo_config)
     out.mkdir(parents=True, exist_ok=True)
     device = resolve_device(cfg.device)
-    backend, ckpt = resolve_backend(cfg.backend, cfg.checkpoint)
     times: dict[str, float] = {}
     t_all = time.perf_counter()
 
@@ -217,6 +237,7 @@ def run_demo(cfg: DemoConfig, out: str | Path) -> dict:
         backend=backend,
         checkpoint=ckpt,
         device=device,
+        stereo_config=cfg.stereo_config if backend == "stereo" else None,
         fusion_preset=fusion_config_file(
             out,
             backend,

@@ -114,9 +114,16 @@ class StereoConfig(BaseModel):
         return 8 * len(self.desc_scales)
 
 
-def load_stereo_config(path: str | Path) -> StereoConfig:
-    """Read a :class:`StereoConfig` from a YAML file (keys as the fields; missing = default)."""
-    path = Path(path)
+def load_stereo_config(path: str | Path | None = None) -> StereoConfig:
+    """Read a :class:`StereoConfig` from a YAML file (keys as the fields; missing = default).
+
+    ``None`` reads the packaged ``stereo.yaml``; a value that is not a file but the name of a
+    packaged preset (``stereo_fast``) reads ``sonar_mast3r/configs/<name>.yaml``.
+    """
+    path = default_config_path() if path is None else Path(path)
+    preset = default_config_path().with_name(f"{path.name}.yaml")
+    if not path.exists() and path.suffix == "" and path.parent == Path(".") and preset.is_file():
+        path = preset
     try:
         data = yaml.safe_load(path.read_text()) or {}
     except (OSError, yaml.YAMLError) as exc:
