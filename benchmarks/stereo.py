@@ -202,6 +202,7 @@ def main() -> None:
     ap.add_argument("--warmup", type=int, default=3)
     ap.add_argument("--preset", default=None, help="DIS preset (ultrafast | fast | medium)")
     ap.add_argument("--flow-scale", type=float, default=None)
+    ap.add_argument("--upsample-width", type=int, default=None, help="flow_upsample_width")
     ap.add_argument(
         "--finest-scale", type=int, default=None, help="DIS finest pyramid level (0: full res)"
     )
@@ -222,6 +223,8 @@ def main() -> None:
         over["flow_preset"] = args.preset
     if args.flow_scale:
         over["flow_scale"] = args.flow_scale
+    if args.upsample_width is not None:
+        over["flow_upsample_width"] = args.upsample_width or None  # 0: never
     if args.finest_scale is not None:
         over["flow_finest_scale"] = args.finest_scale
     if args.smoothness is not None:
@@ -233,7 +236,8 @@ def main() -> None:
         out["speed"] = s
         print(
             f"stereo backend, {W}x{H}, {args.threads} threads, DIS {cfg.flow_preset}, "
-            f"flow scale {cfg.flow_scale}, finest scale {cfg.flow_finest_scale}, "
+            f"flow scale {cfg.flow_scale}, upsample width {cfg.flow_upsample_width}, "
+            f"finest scale {cfg.flow_finest_scale}, "
             f"smoothness {cfg.flow_smoothness}"
         )
         for key in ("encode", "predict_encoded", "track", "pair"):

@@ -288,7 +288,7 @@ def test_config_preset_and_errors(tmp_path):
     assert load_stereo_config(default_config_path()) == StereoConfig()
     assert load_stereo_config() == StereoConfig()
     fast = load_stereo_config(default_config_path().with_name("stereo_fast.yaml"))
-    assert fast == StereoConfig(flow_preset="fast", flow_smoothness=None)
+    assert fast == StereoConfig(flow_preset="fast", flow_smoothness=None, flow_upsample_width=None)
     assert load_stereo_config("stereo_fast") == fast  # a packaged preset by name
     with pytest.raises(ConfigError, match="cannot read"):
         load_stereo_config("stereo_slowest")
@@ -338,3 +338,21 @@ def test_dis_options(pair, field, value, getter, preset_value, bad):
     assert np.median(_rel_depth_error(p.X_ii[0], depth_i)[conf]) < 0.02
     with pytest.raises(ValueError):
         StereoConfig(**{field: bad})
+
+
+def test_narrow_images_are_upsampled_for_the_flow(pair):
+    """A 256 px image runs its flow at 512 px (``flow_upsample_width``); outputs keep its size."""
+    from sonar_mast3r.models.stereo import scale_intrinsics
+
+    img_i, img_j, depth_i, _, T_ij = pair
+    h, w = H // 2, W // 2
+    a, b, d = (cv2.resize(x, (w, h), interpolation=cv2.INTER_AREA) for x in (img_i, img_j, depth_i))
+    K2 = scale_intrinsics(torch.from_numpy(K_NP)[None], 0.5, 0.5)
+    for up, flow_shape in ((512, (H, W)), (None, (h, w))):
+        m = StereoConfig(flow_upsample_width=up).setup()
+        assert m.encode(to_tensor(a)).features.flow_images[0].shape == flow_shape
+        p = m.predict(to_tensor(a), to_tensor(b), torch.from_numpy(T_ij)[None], K2)
+        assert p.X_ii.shape == (1, h, w, 3) and p.C_i.shape == (1, h, w)
+        conf = p.C_i[0].numpy() > 2.0
+        assert conf.mean() > 0.8
+        assert np.median(_rel_depth_error(p.X_ii[0], d)[conf]) < 0.01

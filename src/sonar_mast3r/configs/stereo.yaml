@@ -1,8 +1,10 @@
 # Classical stereo backend (sonar_mast3r.models.stereo.StereoConfig); see docs/stereo.md.
 # Pixel quantities are in full-resolution pixels of the preprocessed (rectified) image.
 flow_preset: medium          # DIS optical flow preset: ultrafast | fast | medium
-flow_scale: 0.5            # flow and geometry at half resolution, upsampled to the image
+flow_scale: 0.5            # flow and geometry at half resolution, resized back to the image
 flow_min_width: 256        # ... but at least 256 px wide (or the image's width)
+flow_upsample_width: 512   # narrower images are upsampled towards 512 px for the flow
+flow_max_upscale: 2.0      # ... by at most 2x
 flow_finest_scale: null    # DIS finest pyramid level (0: full flow resolution; null: the preset's, 1)
 flow_smoothness: 5.0       # DIS variational refinement alpha (null: the preset's, 20); lower = sharper edges
 flow_prior_depth: 0.6      # [m] plane whose homography pre-warps image j before flow (null: rotation only)

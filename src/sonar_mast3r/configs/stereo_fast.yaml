@@ -1,8 +1,10 @@
 # Classical stereo backend, faster variant (DIS fast) for slow CPUs; see docs/stereo.md.
 # Pixel quantities are in full-resolution pixels of the preprocessed (rectified) image.
 flow_preset: fast            # DIS preset: fast (~10 ms less per pair on one core, ~2x depth error)
-flow_scale: 0.5            # flow and geometry at half resolution, upsampled to the image
+flow_scale: 0.5            # flow and geometry at half resolution, resized back to the image
 flow_min_width: 256        # ... but at least 256 px wide (or the image's width)
+flow_upsample_width: null  # no upsampling of narrow images (2x flow cost in stereo.yaml)
+flow_max_upscale: 2.0      # (unused without flow_upsample_width)
 flow_smoothness: null      # DIS fast's own variational smoothness (the 5 of stereo.yaml is measured with medium only)
 flow_prior_depth: 0.6      # [m] plane whose homography pre-warps image j before flow (null: rotation only)
 flow_normalize: true       # stretch 1-99 percentile to 0..255 before flow

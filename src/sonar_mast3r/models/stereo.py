@@ -61,9 +61,16 @@ class StereoConfig(BaseModel):
     flow_preset: Literal["ultrafast", "fast", "medium"] = "medium"
     """DIS optical-flow preset (OpenCV)."""
     flow_scale: float = Field(0.5, gt=0.0, le=1.0)
-    """Flow and geometry are computed on images resized by this factor, then upsampled."""
+    """Flow and geometry are computed on images resized by this factor, then resized back."""
     flow_min_width: int = Field(256, ge=8)
-    """...but never narrower than this (or the image): small images keep their resolution."""
+    """...but never narrower than this (or the image)."""
+    flow_upsample_width: int | None = Field(512, ge=8)
+    """Images narrower than this are upsampled (bicubic) towards it for the flow, by at most
+    ``flow_max_upscale``, and the geometry is averaged back (``None``: never). DIS's patches
+    and pyramid are fixed in pixels, so on a 256 px image they span the objects' edges: 2x
+    gave an 18 % smaller Chamfer distance on the turbidity benchmark (docs/stereo.md)."""
+    flow_max_upscale: float = Field(2.0, ge=1.0)
+    """Largest upsampling factor ``flow_upsample_width`` may ask for."""
     flow_finest_scale: int | None = Field(None, ge=0, le=4)
     """Finest pyramid level DIS refines to (0: the flow image's own resolution, 1: half of it;
     ``None``: the preset's, 1 for ``medium``)."""
@@ -587,8 +594,9 @@ def scale_intrinsics(K: torch.Tensor, sx: float, sy: float) -> torch.Tensor:
     return K
 
 
-def _upsample(x: torch.Tensor, H: int, W: int) -> torch.Tensor:
-    """(B, C, h, w) -> (B, C, H, W) bilinear, pixel-centre aligned."""
+def _resize(x: torch.Tensor, H: int, W: int) -> torch.Tensor:
+    """(B, C, h, w) -> (B, C, H, W) bilinear, pixel-centre aligned (from a 2x flow image: the
+    mean of each 2x2 block)."""
     if x.shape[-2:] == (H, W):
         return x
     return F.interpolate(x, size=(H, W), mode="bilinear", align_corners=False)
@@ -626,8 +634,9 @@ class StereoModel(PointmapModel):
     OpenCV (in :meth:`encode`, cached per image); triangulation and confidences run in torch on
     ``device``; outputs are on ``device``.
 
-    Geometry is computed at the flow resolution (``flow_scale``) and upsampled bilinearly; the
-    points stay exactly on the full-resolution pixel rays.
+    Geometry is computed at the flow resolution (``flow_scale``, ``flow_min_width``) and
+    resized bilinearly to the image's; the points stay exactly on the full-resolution pixel
+    rays.
     """
 
     name = "stereo"
@@ -661,7 +670,11 @@ class StereoModel(PointmapModel):
 
     def _flow_size(self, H: int, W: int) -> tuple[int, int]:
         cfg = self.config
-        s = max(cfg.flow_scale, min(1.0, cfg.flow_min_width / W))
+        up = cfg.flow_upsample_width
+        if up is not None and up > W:
+            s = min(cfg.flow_max_upscale, up / W)
+        else:
+            s = max(cfg.flow_scale, min(1.0, cfg.flow_min_width / W))
         return max(8, round(H * s)), max(8, round(W * s))
 
     def encode(self, img: torch.Tensor) -> EncodedImage:
@@ -677,7 +690,8 @@ class StereoModel(PointmapModel):
         D = np.empty((B, H, W, cfg.desc_dim), np.float32)
         w_tex = np.empty((B, H, W), np.float32)
         for k, g in enumerate(gray):
-            small = g if (h, w) == (H, W) else cv2.resize(g, (w, h), interpolation=cv2.INTER_AREA)
+            interp = cv2.INTER_AREA if w < W else cv2.INTER_CUBIC
+            small = g if (h, w) == (H, W) else cv2.resize(g, (w, h), interpolation=interp)
             f = small
             if cfg.flow_normalize:
                 lo, hi = np.percentile(small, (1, 99))
@@ -787,7 +801,7 @@ class StereoModel(PointmapModel):
         W: int,
     ) -> torch.Tensor:
         """Depths and weights of moving pairs from their flow images ``a``, ``b`` (B lists),
-        upsampled to (H, W): (B, 4, H, W) as ``depth_i, depth_j, w_i, w_j``."""
+        resized to (H, W): (B, 4, H, W) as ``depth_i, depth_j, w_i, w_j``."""
         cfg = self.config
         h, w = a[0].shape
         T_inv = torch.linalg.inv(T_ij)
@@ -804,7 +818,7 @@ class StereoModel(PointmapModel):
         _filled_depth(gj, cfg.fallback_depth, out=small[:, 1])
         small[:, 2] = gi.w
         small[:, 3] = gj.w
-        return _upsample(small, H, W)
+        return _resize(small, H, W)
 
     def _check_pose(
         self, T_ij: torch.Tensor | None, K: torch.Tensor | None, B: int
