@@ -8,3 +8,5 @@ thresholds:
   tau_q: 2.0     # τ_q
 keyframes:
   track_min_baseline: 0.04   # m: closer frames give the triangulating backend no parallax (C = 1)
+graph:
+  world_poses: arm           # the backend triangulates with the arm's poses: keep them (docs/fusion.md)
