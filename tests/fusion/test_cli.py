@@ -142,6 +142,21 @@ def test_cli_run_matches_streaming_api(on_disk, tmp_path, monkeypatch) -> None:
     assert pipe.seen_through(behind, 0.05).mean() < 0.05
     assert pipe.seen_through(np.zeros((0, 3)), 0.05).shape == (0,)
 
+    # free_space_margin: on the test double's consistent keyframes the map keeps (nearly) all
+    # of its points; its own half-way points, said to come from keyframe 0, are judged by the
+    # other keyframes only
+    pts = pipe.point_cloud(free_space=False)[0]
+    pipe.config.keyframes.free_space_margin = 0.03
+    kept = pipe.point_cloud()[0]
+    assert 0.98 * len(pts) <= len(kept) <= len(pts)
+    own = np.full(len(half), kf0.keyframe_id)
+    assert (
+        pipe.seen_through(half, 0.05, keyframe_ids=own).mean()
+        < pipe.seen_through(half, 0.05).mean()
+    )
+    with pytest.raises(ValueError, match="keyframe"):
+        pipe.seen_through(half, 0.05, keyframe_ids=own + 1000)
+
 
 def test_acoustic_fill_adds_only_what_the_camera_did_not_see(tmp_path):
     """fill_distance: acoustic surface points near the optical map are left out; all of them

@@ -130,7 +130,12 @@ def execute(
                 "median_residual_before": fit.residual_before,
                 "median_residual_after": fit.residual_after,
             }
-    cloud = pipe.point_cloud()
+    cloud = pipe.point_cloud(free_space=False)
+    margin = cfg.keyframes.free_space_margin
+    if margin is not None:  # what point_cloud() does, counted for run.json
+        keep = ~pipe.seen_through(cloud[0], margin, keyframe_ids=cloud[2])
+        extra["free_space"] = {"margin": margin, "removed": int((~keep).sum())}
+        cloud = tuple(x[keep] for x in cloud)
     fallback = acoustic_fallback(cloud, pipe, grid, ds, cfg)
     paths = write_outputs(out, pipe, extra=extra, wall_s=wall, cloud=cloud, fallback=fallback)
     if observer is not None:

@@ -137,6 +137,12 @@ class GraphConfig(_Cfg):
 class KeyframeConfig(_Cfg):
     filtering_mode: Literal["weighted_pointmap", "recent", "first"] = "weighted_pointmap"
     export_conf: float = Field(1.5, ge=0, description="points with C̄ > this go to the map")
+    free_space_margin: float | None = Field(
+        None,
+        gt=0,
+        description="a map point that another keyframe, seeing it from no farther away, saw "
+        "through by more than this [m] is left out (null: keep every point; docs/fusion.md)",
+    )
     recovery_window: int = Field(10, gt=0, description="recent frames searched in recovery")
     init_min_baseline: float = Field(
         0.05,

@@ -49,6 +49,7 @@ from sonar_mast3r.fusion.refine import (
     fit_distortions,
 )
 from sonar_mast3r.fusion.scale import ransac_scale, refine_scale
+from sonar_mast3r.fusion.visibility import seen_through
 from sonar_mast3r.io.camera import CameraFrame, CameraModel, PinholeCamera
 from sonar_mast3r.io.poses import invert_pose, validate_pose
 from sonar_mast3r.models.base import EncodedImage, PairPrediction, PointmapModel
@@ -679,9 +680,22 @@ class Pipeline:
             T = torch.cat((sim3.from_matrix(T_arm).to(T.dtype)[:7], T[7:]))
         return T
 
-    def point_cloud(self, conf: float | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Metric map: points (M, 3) float32 world, colours (M, 3) uint8, keyframe id (M,)."""
+    def point_cloud(
+        self, conf: float | None = None, *, free_space: bool = True
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Metric map: points (M, 3) float32 world, colours (M, 3) uint8, keyframe id (M,).
+
+        Every keyframe pixel with ``C̄ > conf`` (default ``export_conf``), less, when
+        ``keyframes.free_space_margin`` is set and ``free_space``, the points that another
+        keyframe seeing them from no farther away saw through by more than that margin
+        (:meth:`seen_through`).
+        """
         conf = self.config.keyframes.export_conf if conf is None else conf
+        margin = self.config.keyframes.free_space_margin
+        if free_space and margin is not None:
+            pts, cols, ids = self.point_cloud(conf, free_space=False)
+            keep = ~self.seen_through(pts, margin, conf, keyframe_ids=ids)
+            return pts[keep], cols[keep], ids[keep]
         pts, cols, ids = [], [], []
         for kf in self.map.keyframes:
             m = (kf.C_mean > conf) & torch.isfinite(kf.X).all(-1)
@@ -737,39 +751,66 @@ class Pipeline:
             kf.X = (X * ratio[..., None].to(X.dtype)).reshape(kf.X.shape)
         return res
 
+    def _views(self, conf: float) -> tuple[torch.Tensor, ...]:
+        """The keyframes as :func:`~sonar_mast3r.fusion.visibility.seen_through` reads them:
+        rotations (B, 3, 3), centres (B, 3), metric z (B, H, W), ``C̄ > conf`` masks, K and the
+        keyframe ids (B,), at the world poses (:meth:`world_pose`), float64."""
+        Rs, cs, zs, oks, ids = [], [], [], [], []
+        for kf in self.map.keyframes:
+            T = self.world_pose(kf.keyframe_id).to(device=self.device, dtype=torch.float64)  # type: ignore[arg-type]
+            M, s = sim3.matrix(T), sim3.scale(T)
+            z = kf.X.reshape(self.H, self.W, 3)[..., 2].double() * s
+            Rs.append(M[:3, :3] / s)
+            cs.append(M[:3, 3])
+            zs.append(z)
+            oks.append((kf.C_mean.reshape(self.H, self.W) > conf) & torch.isfinite(z))
+            ids.append(kf.keyframe_id)
+        K = torch.as_tensor(self.camera.K, dtype=torch.float64, device=self.device)
+        return (
+            torch.stack(Rs),
+            torch.stack(cs),
+            torch.stack(zs),
+            torch.stack(oks),
+            K,
+            torch.as_tensor(ids, device=self.device),
+        )
+
     def seen_through(
-        self, points: np.ndarray, margin: float, conf: float | None = None
+        self,
+        points: np.ndarray,
+        margin: float,
+        conf: float | None = None,
+        *,
+        keyframe_ids: np.ndarray | None = None,
     ) -> np.ndarray:
         """Boolean mask (N,): the points (N, 3, world, metres) that some keyframe's camera saw
         through, i.e. that project into a keyframe pixel with confidence ``C̄ > conf`` (default
-        ``export_conf``) whose depth lies more than ``margin`` metres beyond the point's.
+        ``export_conf``) whose depth lies more than ``margin`` metres beyond the point's
+        (:func:`~sonar_mast3r.fusion.visibility.seen_through`).
 
         That pixel's ray crossed the point's place on its way to a surface farther away, so the
         camera reports free space there (used to keep the acoustic fill out of what the camera
-        saw). Depths are z in the keyframe's rectified pinhole frame, nearest pixel.
+        saw). ``keyframe_ids`` (N,): the points are the map's own (:meth:`point_cloud`'s ids);
+        then only the other keyframes that see a point from no farther away judge it.
         """
         conf = self.config.keyframes.export_conf if conf is None else conf
+        if not self.map.keyframes:
+            return np.zeros(len(points), dtype=bool)
         pts = torch.as_tensor(np.asarray(points), dtype=torch.float64, device=self.device)
-        out = torch.zeros(len(pts), dtype=torch.bool, device=self.device)
-        if len(pts) == 0:
-            return out.cpu().numpy()
-        K = torch.as_tensor(self.camera.K, dtype=torch.float64, device=self.device)
-        for kf in self.map.keyframes:
-            T = self.world_pose(kf.keyframe_id).to(device=self.device, dtype=torch.float64)  # type: ignore[arg-type]
-            s = sim3.scale(T)
-            q = sim3.act(sim3.inv(T), pts)  # canonical keyframe frame (scale s to metres)
-            z = q[:, 2]
-            front = z > 1e-6
-            uv = q[:, :2] / torch.where(front, z, torch.ones_like(z))[:, None]
-            u = torch.round(K[0, 0] * uv[:, 0] + K[0, 2])
-            v = torch.round(K[1, 1] * uv[:, 1] + K[1, 2])
-            ok = front & (u >= 0) & (u < self.W) & (v >= 0) & (v < self.H)
-            idx = (v[ok] * self.W + u[ok]).long()
-            Xz = kf.X.reshape(-1, 3)[idx, 2].double()
-            good = (kf.C_mean.reshape(-1)[idx] > conf) & torch.isfinite(Xz)
-            through = good & ((Xz - z[ok]) * s > margin)
-            out[torch.nonzero(ok).squeeze(1)[through]] = True
-        return out.cpu().numpy()
+        R, c, z, ok, K, ids = self._views(conf)
+        source = None
+        if keyframe_ids is not None:
+            # keyframe id -> row of the stacked views
+            lut = torch.full((int(ids.max()) + 1,), -1, dtype=torch.long)
+            lut[ids.cpu()] = torch.arange(len(ids))
+            kid = torch.as_tensor(np.asarray(keyframe_ids), dtype=torch.long)
+            if kid.shape != (len(pts),):
+                raise ValueError(f"keyframe_ids: expected ({len(pts)},), got {tuple(kid.shape)}")
+            bad = (kid < 0) | (kid >= len(lut))
+            source = lut[kid.clamp(0, len(lut) - 1)]
+            if bool((bad | (source < 0)).any()):
+                raise ValueError("keyframe_ids names a keyframe the map does not have")
+        return seen_through(pts, R, c, z, ok, K, margin, source=source).cpu().numpy()
 
     def summary(self) -> dict[str, Any]:
         modes: dict[str, int] = {}

@@ -1,0 +1,79 @@
+"""Free space seen by the keyframes: which points lie where a camera saw through.
+
+A confident keyframe pixel says two things: there is a surface at its depth, and the space in
+front of it along its ray is empty. A point that projects into such a pixel more than a
+margin *in front of* the pixel's depth therefore sits in space that keyframe saw through. The
+fusion uses this twice (docs/fusion.md): to keep the acoustic fill out of what the camera
+saw, and to drop the optical map's own points that a closer keyframe saw through (the skirts a
+coarse, distant view leaves next to an object's edges).
+
+Conventions: world points in metres; each keyframe has a rigid camera-to-world pose (rotation
+and camera centre, OpenCV camera frame) and a metric depth map ``z`` (along the optical axis,
+not the ray length) on the rectified pinhole image ``K``; pixels are looked up at the nearest
+pixel centre.
+"""
+
+from __future__ import annotations
+
+import torch
+
+
+def seen_through(
+    points: torch.Tensor,
+    R: torch.Tensor,
+    c: torch.Tensor,
+    depth: torch.Tensor,
+    valid: torch.Tensor,
+    K: torch.Tensor,
+    margin: float,
+    *,
+    source: torch.Tensor | None = None,
+) -> torch.Tensor:
+    """Mask (N,) of the points some keyframe saw through (module docstring).
+
+    Args:
+        points: (N, 3) world points.
+        R: (B, 3, 3) camera-to-world rotations of the B keyframes.
+        c: (B, 3) their camera centres (world).
+        depth: (B, H, W) metric z of each keyframe pixel.
+        valid: (B, H, W) bool, the pixels whose depth counts (confident, finite).
+        K: (3, 3) pinhole intrinsics shared by the keyframes.
+        margin: metres the pixel's depth must exceed the point's depth by.
+        source: optional (N,) long, the keyframe each point comes from. Then a keyframe does
+            not judge its own points, and only keyframes that see the point from no farther
+            away (z no larger than in its own keyframe) do, so a coarser view cannot remove
+            a finer view's detail.
+
+    Returns:
+        (N,) bool on ``points``' device.
+    """
+    N = points.shape[0]
+    B, H, W = depth.shape
+    out = torch.zeros(N, dtype=torch.bool, device=points.device)
+    if N == 0 or B == 0:
+        return out
+    dt = points.dtype
+    R, c, K = R.to(points.device, dt), c.to(points.device, dt), K.to(points.device, dt)
+    depth = depth.to(points.device, dt)
+    valid = valid.to(points.device)
+    own_z = None
+    if source is not None:
+        source = source.to(points.device)
+        # z of each point in its own keyframe: (p - c_src) . (R_src's optical axis)
+        own_z = ((points - c[source]) * R[source, :, 2]).sum(-1)
+    for b in range(B):
+        q = (points - c[b]) @ R[b]  # camera coordinates (R^T (p - c) for every row)
+        z = q[:, 2]
+        front = z > 1e-6
+        zs = torch.where(front, z, torch.ones_like(z))
+        u = torch.round(K[0, 0] * q[:, 0] / zs + K[0, 2])
+        v = torch.round(K[1, 1] * q[:, 1] / zs + K[1, 2])
+        ok = front & (u >= 0) & (u < W) & (v >= 0) & (v < H)
+        if source is not None:
+            ok &= (source != b) & (z <= own_z)  # type: ignore[operator]
+        sel = torch.nonzero(ok).squeeze(1)
+        idx = (v[sel] * W + u[sel]).long()
+        zb = depth[b].reshape(-1)[idx]
+        hit = valid[b].reshape(-1)[idx] & (zb - z[sel] > margin)
+        out[sel[hit]] = True
+    return out
