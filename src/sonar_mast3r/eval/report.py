@@ -74,9 +74,25 @@ def plot_reconstruction(
         colors = None if colors is None else np.asarray(colors)[idx]
     c = (np.asarray(colors, float) / 255.0) if colors is not None and len(pts) else None
     size = float(np.clip(3e4 / max(len(pts), 1), 0.3, 6.0))  # sparse clouds (grids) stay visible
+    # A few stray points (a flying pixel metres away) must not shrink the map to a corner:
+    # the views span the 0.1-99.9 % range of the points and the objects, 5 cm wider.
+    lims = None
+    if len(pts) >= 100:
+        corners = np.concatenate([_box_corners_xy(o)[:, :2] for o in objects]) if objects else None
+        lo, hi = np.quantile(pts, [0.001, 0.999], axis=0)
+        if corners is not None:
+            lo[:2], hi[:2] = np.minimum(lo[:2], corners.min(0)), np.maximum(hi[:2], corners.max(0))
+        lims = (lo - 0.05, hi + 0.05)
     for ax, (a, b), name in zip(
         axes, [(0, 1), (0, 2)], ["top view (x-y)", "side view (x-z)"], strict=True
     ):
+        if lims is not None:
+            ax.set_xlim(lims[0][a], lims[1][a])
+            ax.set_ylim(lims[0][b], lims[1][b])
+            inside = (pts[:, [a, b]] >= lims[0][[a, b]]) & (pts[:, [a, b]] <= lims[1][[a, b]])
+            n_out = int((~inside.all(1)).sum())
+            if n_out:
+                name = f"{name}, {n_out} points outside"
         if len(pts):
             order = np.argsort(pts[:, 3 - a - b]) if (a, b) == (0, 1) else np.argsort(-pts[:, 1])
             ax.scatter(
