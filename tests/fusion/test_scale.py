@@ -48,3 +48,33 @@ def test_refine_scale_modes() -> None:
     X_k2 = 0.9 * (X_f @ T[:3, :3].T + T[:3, 3])
     assert abs(scale.refine_scale(X_k2, X_f, T, mode="paper") - 0.9) < 1e-9
     assert math.isnan(scale.refine_scale(X_k[:0], X_f[:0], T))
+    for mode, Xk in (("pointmap", X_k), ("paper", X_k2)):
+        exact = scale.refine_scale(Xk, X_f, T, mode=mode, estimator="median")
+        assert abs(exact - (1.08 if mode == "pointmap" else 0.9)) < 1e-9
+
+
+def test_median_refinement_is_not_biased_by_depth_noise() -> None:
+    """20 % depth noise on the frame's points: least squares shrinks s_p by ~1 / (1 + 0.2²),
+    the median distance ratio does not; mismatched points do not move it either."""
+    g = torch.Generator().manual_seed(2)
+    n = 4000
+    X_f = torch.randn(n, 3, generator=g, dtype=torch.float64) * 0.2
+    X_f[:, 2] += 1.0
+    T = torch.eye(4, dtype=torch.float64)
+    X_k = 1.08 * X_f  # pointmap mode, identity pose: X_k = s X_f
+    noisy = X_f * (1 + 0.2 * torch.randn(n, 1, generator=g, dtype=torch.float64))
+    ls = scale.refine_scale(X_k, noisy, T)
+    med = scale.refine_scale(X_k, noisy, T, estimator="median")
+    assert ls < 1.08 * 0.975 and abs(med - 1.08) < 0.01
+    # 10 % mismatches, each a factor 1/2..2 off along its ray
+    noisy[:400] *= torch.exp(
+        torch.empty(400, 1, dtype=torch.float64).uniform_(-0.7, 0.7, generator=g)
+    )
+    assert abs(scale.refine_scale(X_k, noisy, T, estimator="median") - 1.08) < 0.015
+    assert scale.refine_scale(X_k, noisy, T) < ls  # least squares falls further
+    # weights: only the points with positive weight count
+    X_k2 = X_k.clone()
+    X_k2[:400] = 1.3 * X_f[:400]
+    w = torch.zeros(n, dtype=torch.float64)
+    w[:400] = 1
+    assert abs(scale.refine_scale(X_k2, X_f, T, weights=w, estimator="median") - 1.3) < 1e-9

@@ -11,3 +11,5 @@ keyframes:
   free_space_margin: 0.03    # m: drop map points a closer keyframe saw through (docs/fusion.md)
 graph:
   world_poses: arm           # the backend triangulates with the arm's poses: keep them (docs/fusion.md)
+scale:
+  refine_estimator: median   # s_p from the median distance ratio: least squares shrinks it (docs/fusion.md)

@@ -61,6 +61,11 @@ class ScaleConfig(_Cfg):
         "pointmap",
         description="s_p: 'pointmap' ||X_k − T_kf(s X_f)||², 'paper' ||X_k − s T_kf X_f||²",
     )
+    refine_estimator: Literal["least_squares", "median"] = Field(
+        "least_squares",
+        description="s_p: the paper's least squares, or the median distance ratio (unbiased "
+        "by depth noise; fusion.scale.refine_scale)",
+    )
     min_matches: int = Field(50, gt=0, description="fewer Ω_M' matches: s_p = 1")
     sp_range: tuple[float, float] = Field(
         (0.5, 2.0), description="an s_p outside this range is rejected (set to 1)"

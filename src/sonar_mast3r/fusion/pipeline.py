@@ -507,6 +507,7 @@ class Pipeline:
                 X_ff[idx][omega].double(),
                 torch.as_tensor(T_kf, device=self.device),
                 mode=sc.refine_mode,
+                estimator=sc.refine_estimator,
             )
             if math.isfinite(cand) and sc.sp_range[0] <= cand <= sc.sp_range[1]:
                 s_p = cand

@@ -107,6 +107,7 @@ def refine_scale(
     *,
     mode: Literal["pointmap", "paper"] = "pointmap",
     weights: torch.Tensor | None = None,
+    estimator: Literal["least_squares", "median"] = "least_squares",
 ) -> float:
     """Closed-form scale refinement ``s_p`` between matched metric points (paper eq. for s_p).
 
@@ -118,6 +119,13 @@ def refine_scale(
             the arm translation); ``"pointmap"`` (default) minimises ``||X_k − T_kf (s X_f)||²``,
             i.e. it rescales only the frame's pointmap and keeps the metric arm translation.
         weights: optional (N,) non-negative weights.
+        estimator: ``"least_squares"`` (the paper's) minimises the squared norm above;
+            ``"median"`` takes the median ratio ``|A| / |B|`` of the two sides' distances from
+            the frame's camera (``A = X_k − t``, ``B = R X_f``; paper mode: from the keyframe's,
+            ``A = X_k``, ``B = T_kf X_f``) over the points with positive weight. Least squares
+            with a noisy ``X_f`` is biased low (errors in the regressor shrink the slope by
+            ``1 / (1 + σ²)``), and the bias compounds along a chain of keyframes; the median
+            ratio is not, and ignores mismatched points.
 
     Returns:
         ``s_p`` (NaN for an empty or degenerate input).
@@ -134,6 +142,10 @@ def refine_scale(
     else:
         B = RX
         A = X_k - t
+    if estimator == "median":
+        r = A.norm(dim=-1) / B.norm(dim=-1)
+        ok = (w > 0) & torch.isfinite(r)
+        return float(r[ok].median()) if bool(ok.any()) else float("nan")
     den = (w[:, None] * B * B).sum()
     if not torch.isfinite(den) or den <= 0:
         return float("nan")
