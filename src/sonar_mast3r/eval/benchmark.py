@@ -257,7 +257,9 @@ def run_turbidity_benchmark(cfg: BenchmarkConfig, out: str | Path) -> list[Row]:
     md = [
         "# Turbidity benchmark",
         "",
-        f"Backend: {cfg.backend}; seed {cfg.seed}; scene: {scene}.",
+        f"Backend: {cfg.backend}"
+        + (f" ({cfg.stereo_config})" if cfg.stereo_config else "")
+        + f"; seed {cfg.seed}; scene: {scene}.",
         "",
         table_markdown(rows),
         "",
