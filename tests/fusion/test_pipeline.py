@@ -184,3 +184,20 @@ def test_arm_world_poses_keep_the_arm_pose_and_the_graph_scale() -> None:
     pts_arm = pipe.point_cloud()[0]
     assert pts_arm.shape == pts_aligned.shape
     assert 0 < float(np.median(np.linalg.norm(pts_arm - pts_aligned, axis=1))) < 0.02
+
+
+def test_acoustic_keyframe_scale_anchors_every_keyframe_on_the_sonar() -> None:
+    """keyframe_scale: acoustic starts each keyframe at s_m X_ff (no s_p chain); on the test
+    double (random per-pair scale, undone by s_m) the map stays metric either way."""
+    cfg = small_config()
+    cfg.keyframes.keyframe_scale = "acoustic"
+    pipe, ds = build(config=cfg)
+    res = run_offline(pipe, ds.optical.frames)
+    kfs = pipe.map.keyframes
+    assert len(kfs) >= 2 and all(k.s_p == 1.0 for k in kfs)
+    assert any(r.mode == "keyframe" and r.s_p not in (None, 1.0) for r in res[1:])  # s_p ran
+    err = keyframe_errors(pipe, ds)
+    assert np.all(np.abs(err["ratio"] - 1) < 0.02), err["ratio"]
+    ref, _ = build()
+    run_offline(ref, ds.optical.frames)
+    assert any(k.s_p != 1.0 for k in ref.map.keyframes[1:])  # refined: the chain's s_p

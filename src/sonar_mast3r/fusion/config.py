@@ -142,6 +142,11 @@ class GraphConfig(_Cfg):
 class KeyframeConfig(_Cfg):
     filtering_mode: Literal["weighted_pointmap", "recent", "first"] = "weighted_pointmap"
     export_conf: float = Field(1.5, ge=0, description="points with C̄ > this go to the map")
+    keyframe_scale: Literal["refined", "acoustic"] = Field(
+        "refined",
+        description="a new keyframe's pointmap: s_m s_p X_ff (refined to the reference "
+        "keyframe's scale, so scales chain) or s_m X_ff (the acoustic scale alone; docs/fusion.md)",
+    )
     free_space_margin: float | None = Field(
         None,
         gt=0,

@@ -517,16 +517,19 @@ class Pipeline:
         info.X_f, info.C_f = s * X_ff, C_ff
         info.matches_ref, info.matches_frame = q[omega], idx[omega]
         info.reference_image = ref.image
+        # The frame's own pointmap, as it would start a keyframe: refined to the reference's
+        # scale (a chain), or the acoustic scale alone (keyframes.keyframe_scale).
+        s_own = s if self.config.keyframes.keyframe_scale == "refined" else 1.0
         state = FrameState(
             frame.index,
             float(frame.timestamp),
             T_Wf,
             img,
             enc,
-            s * X_ff,
+            s_own * X_ff,
             C_ff.clone(),
             s_m=s_m,
-            s_p=s_p,
+            s_p=s_own,
         )
         if a_match < th.tau_r:
             self.mode = "recovery"
