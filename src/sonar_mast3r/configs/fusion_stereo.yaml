@@ -8,6 +8,7 @@ thresholds:
   tau_q: 2.0     # τ_q
 keyframes:
   track_min_baseline: 0.04   # m: closer frames give the triangulating backend no parallax (C = 1)
+  keyframe_scale: acoustic   # a new keyframe starts at s_m X_ff: no s_p chain (docs/fusion.md)
   free_space_margin: 0.03    # m: drop map points a closer keyframe saw through (docs/fusion.md)
 graph:
   world_poses: arm           # the backend triangulates with the arm's poses: keep them (docs/fusion.md)
