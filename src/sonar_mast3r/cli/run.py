@@ -130,12 +130,10 @@ def execute(
                 "median_residual_before": fit.residual_before,
                 "median_residual_after": fit.residual_after,
             }
-    cloud = pipe.point_cloud(free_space=False)
-    margin = cfg.keyframes.free_space_margin
-    if margin is not None:  # what point_cloud() does, counted for run.json
-        keep = ~pipe.seen_through(cloud[0], margin, keyframe_ids=cloud[2])
-        extra["free_space"] = {"margin": margin, "removed": int((~keep).sum())}
-        cloud = tuple(x[keep] for x in cloud)
+    # what point_cloud() does, with the points the free-space rule left out counted
+    cloud, removed = pipe.drop_seen_through(pipe.point_cloud(free_space=False))
+    if cfg.keyframes.free_space_margin is not None:
+        extra["free_space"] = {"margin": cfg.keyframes.free_space_margin, "removed": removed}
     fallback = acoustic_fallback(cloud, pipe, grid, ds, cfg)
     paths = write_outputs(out, pipe, extra=extra, wall_s=wall, cloud=cloud, fallback=fallback)
     if observer is not None:

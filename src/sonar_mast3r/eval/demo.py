@@ -237,7 +237,7 @@ def run_demo(cfg: DemoConfig, out: str | Path) -> dict:
         backend=backend,
         checkpoint=ckpt,
         device=device,
-        stereo_config=cfg.stereo_config if backend == "stereo" else None,
+        stereo_config=cfg.stereo_config,  # checked above: None unless the backend is stereo
         fusion_preset=fusion_config_file(
             out,
             backend,

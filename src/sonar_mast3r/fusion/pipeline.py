@@ -695,11 +695,8 @@ class Pipeline:
         (:meth:`seen_through`).
         """
         conf = self.config.keyframes.export_conf if conf is None else conf
-        margin = self.config.keyframes.free_space_margin
-        if free_space and margin is not None:
-            pts, cols, ids = self.point_cloud(conf, free_space=False)
-            keep = ~self.seen_through(pts, margin, conf, keyframe_ids=ids)
-            return pts[keep], cols[keep], ids[keep]
+        if free_space and self.config.keyframes.free_space_margin is not None:
+            return self.drop_seen_through(self.point_cloud(conf, free_space=False), conf)[0]
         pts, cols, ids = [], [], []
         for kf in self.map.keyframes:
             m = (kf.C_mean > conf) & torch.isfinite(kf.X).all(-1)
@@ -755,11 +752,24 @@ class Pipeline:
             kf.X = (X * ratio[..., None].to(X.dtype)).reshape(kf.X.shape)
         return res
 
+    def drop_seen_through(
+        self, cloud: tuple[np.ndarray, np.ndarray, np.ndarray], conf: float | None = None
+    ) -> tuple[tuple[np.ndarray, np.ndarray, np.ndarray], int]:
+        """``cloud`` (points, colours, keyframe ids, as :meth:`point_cloud` with
+        ``free_space=False``) less the points another keyframe, seeing them from no farther
+        away, saw through by more than ``keyframes.free_space_margin``; and how many went."""
+        margin = self.config.keyframes.free_space_margin
+        if margin is None:
+            return cloud, 0
+        pts, cols, ids = cloud
+        keep = ~self.seen_through(pts, margin, conf, keyframe_ids=ids)
+        return (pts[keep], cols[keep], ids[keep]), int((~keep).sum())
+
     def _views(self, conf: float) -> tuple[torch.Tensor, ...]:
-        """The keyframes as :func:`~sonar_mast3r.fusion.visibility.seen_through` reads them:
-        rotations (B, 3, 3), centres (B, 3), metric z (B, H, W), ``C̄ > conf`` masks, K and the
-        keyframe ids (B,), at the world poses (:meth:`world_pose`), float64."""
-        Rs, cs, zs, oks, ids = [], [], [], [], []
+        """The keyframes as :func:`~sonar_mast3r.fusion.visibility.seen_through` reads them
+        (row k = keyframe id k): rotations (B, 3, 3), centres (B, 3), metric z (B, H, W),
+        ``C̄ > conf`` masks and K, at the world poses (:meth:`world_pose`), float64."""
+        Rs, cs, zs, oks = [], [], [], []
         for kf in self.map.keyframes:
             T = self.world_pose(kf.keyframe_id).to(device=self.device, dtype=torch.float64)  # type: ignore[arg-type]
             M, s = sim3.matrix(T), sim3.scale(T)
@@ -768,16 +778,8 @@ class Pipeline:
             cs.append(M[:3, 3])
             zs.append(z)
             oks.append((kf.C_mean.reshape(self.H, self.W) > conf) & torch.isfinite(z))
-            ids.append(kf.keyframe_id)
         K = torch.as_tensor(self.camera.K, dtype=torch.float64, device=self.device)
-        return (
-            torch.stack(Rs),
-            torch.stack(cs),
-            torch.stack(zs),
-            torch.stack(oks),
-            K,
-            torch.as_tensor(ids, device=self.device),
-        )
+        return torch.stack(Rs), torch.stack(cs), torch.stack(zs), torch.stack(oks), K
 
     def seen_through(
         self,
@@ -801,19 +803,14 @@ class Pipeline:
         if not self.map.keyframes:
             return np.zeros(len(points), dtype=bool)
         pts = torch.as_tensor(np.asarray(points), dtype=torch.float64, device=self.device)
-        R, c, z, ok, K, ids = self._views(conf)
         source = None
-        if keyframe_ids is not None:
-            # keyframe id -> row of the stacked views
-            lut = torch.full((int(ids.max()) + 1,), -1, dtype=torch.long)
-            lut[ids.cpu()] = torch.arange(len(ids))
-            kid = torch.as_tensor(np.asarray(keyframe_ids), dtype=torch.long)
-            if kid.shape != (len(pts),):
-                raise ValueError(f"keyframe_ids: expected ({len(pts)},), got {tuple(kid.shape)}")
-            bad = (kid < 0) | (kid >= len(lut))
-            source = lut[kid.clamp(0, len(lut) - 1)]
-            if bool((bad | (source < 0)).any()):
+        if keyframe_ids is not None:  # keyframe ids are the rows of the map (0, 1, ...)
+            source = torch.as_tensor(np.asarray(keyframe_ids), dtype=torch.long)
+            if source.shape != (len(pts),):
+                raise ValueError(f"keyframe_ids: expected ({len(pts)},), got {tuple(source.shape)}")
+            if len(source) and not (0 <= int(source.min()) <= int(source.max()) < len(self.map)):
                 raise ValueError("keyframe_ids names a keyframe the map does not have")
+        R, c, z, ok, K = self._views(conf)
         return seen_through(pts, R, c, z, ok, K, margin, source=source).cpu().numpy()
 
     def summary(self) -> dict[str, Any]:
