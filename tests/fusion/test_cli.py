@@ -16,6 +16,7 @@ from sonar_mast3r.fusion import sim3
 from sonar_mast3r.fusion.config import load_fusion_config
 from sonar_mast3r.fusion.outputs import OUTPUT_FILES, read_ply_points
 from sonar_mast3r.fusion.pipeline import GridDepth
+from sonar_mast3r.fusion.visibility import depth_edges
 from sonar_mast3r.io import load_dataset
 from sonar_mast3r.io.native import write_native
 from tests.doubles import (
@@ -156,6 +157,18 @@ def test_cli_run_matches_streaming_api(on_disk, tmp_path, monkeypatch) -> None:
     )
     with pytest.raises(ValueError, match="keyframe"):
         pipe.seen_through(half, 0.05, keyframe_ids=own + 1000)
+
+    # depth_edge_rel: the map loses exactly its keyframes' depth-edge pixels
+    pipe.config.keyframes.free_space_margin = None
+    pipe.config.keyframes.depth_edge_rel = 0.05
+    expected = 0
+    for kf in pipe.map.keyframes:
+        m = (kf.C_mean > cfg.keyframes.export_conf) & torch.isfinite(kf.X).all(-1)
+        z = kf.X.reshape(1, pipe.H, pipe.W, 3)[..., 2]
+        expected += int((m & ~depth_edges(z, 3, 0.05).reshape(m.shape)).sum())
+    no_edges, _, ids = pipe.point_cloud()
+    assert len(no_edges) == expected < len(pts)
+    assert set(np.unique(ids)) <= {kf.keyframe_id for kf in pipe.map.keyframes}
 
 
 def test_acoustic_fill_adds_only_what_the_camera_did_not_see(tmp_path):

@@ -1,10 +1,11 @@
-"""fusion.visibility.seen_through: free space seen by keyframes, and who may judge a point."""
+"""fusion.visibility: free space seen by keyframes, who may judge a point, and depth edges."""
 
 from __future__ import annotations
 
+import pytest
 import torch
 
-from sonar_mast3r.fusion.visibility import seen_through
+from sonar_mast3r.fusion.visibility import depth_edges, seen_through
 
 H, W, F = 48, 64, 40.0
 K = torch.tensor([[F, 0, (W - 1) / 2], [0, F, (H - 1) / 2], [0, 0, 1]], dtype=torch.float64)
@@ -53,3 +54,23 @@ def test_only_other_keyframes_at_least_as_close_judge_the_maps_own_points():
     assert seen_through(
         torch.zeros(0, 3, dtype=torch.float64), R, c, depth, valid, K, 0.03
     ).shape == (0,)
+
+
+def test_depth_edges_flag_the_pixels_within_the_radius_of_a_step_only():
+    # a box top at 0.5 m on a floor at 0.6 m (columns 20..) plus a gently tilted floor row
+    z = torch.full((1, H, W), 0.6, dtype=torch.float64)
+    z[0, :, 20:] = 0.5
+    z[0] += 0.0005 * torch.arange(H, dtype=torch.float64)[:, None]  # 0.1 %/px: a slanted floor
+    edge = depth_edges(z, 3, 0.05)[0]
+    cols = edge.any(0).nonzero().squeeze(1).tolist()
+    assert cols == [17, 18, 19, 20, 21, 22]  # 3 px either side of the step, nothing else
+    assert edge[:, 17:23].all()
+    # a looser threshold lets the 18 % step pass; a wider radius flags a wider band
+    assert not depth_edges(z, 3, 0.2).any()
+    assert depth_edges(z, 5, 0.05)[0].any(0).nonzero().squeeze(1).tolist() == list(range(15, 25))
+    # a missing depth next to a pixel flags it; the missing pixel itself is not flagged
+    z[0, 10, 5] = float("nan")
+    e = depth_edges(z, 1, 0.05)[0]
+    assert e[10, 4] and e[10, 6] and e[9, 5] and e[11, 5] and not e[10, 5]
+    with pytest.raises(ValueError):
+        depth_edges(z, 0, 0.05)

@@ -10,6 +10,7 @@ keyframes:
   track_min_baseline: 0.04   # m: closer frames give the triangulating backend no parallax (C = 1)
   keyframe_scale: acoustic   # a new keyframe starts at s_m X_ff: no s_p chain (docs/fusion.md)
   free_space_margin: 0.03    # m: drop map points a closer keyframe saw through (docs/fusion.md)
+  depth_edge_rel: 0.05       # drop map pixels 5 % off their neighbours 3 px away: flow skirts
 graph:
   world_poses: arm           # the backend triangulates with the arm's poses: keep them (docs/fusion.md)
 scale:

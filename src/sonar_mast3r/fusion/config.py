@@ -153,6 +153,16 @@ class KeyframeConfig(_Cfg):
         description="a map point that another keyframe, seeing it from no farther away, saw "
         "through by more than this [m] is left out (null: keep every point; docs/fusion.md)",
     )
+    depth_edge_rel: float | None = Field(
+        None,
+        gt=0,
+        description="a map pixel whose depth differs from the pixel depth_edge_radius away "
+        "(left, right, up or down) by more than this fraction of its own is left out: it "
+        "straddles a depth edge (null: keep them; docs/fusion.md)",
+    )
+    depth_edge_radius: int = Field(
+        3, ge=1, description="pixels to the neighbours that depth_edge_rel compares"
+    )
     recovery_window: int = Field(10, gt=0, description="recent frames searched in recovery")
     init_min_baseline: float = Field(
         0.05,

@@ -49,7 +49,7 @@ from sonar_mast3r.fusion.refine import (
     fit_distortions,
 )
 from sonar_mast3r.fusion.scale import ransac_scale, refine_scale
-from sonar_mast3r.fusion.visibility import seen_through
+from sonar_mast3r.fusion.visibility import depth_edges, seen_through
 from sonar_mast3r.io.camera import CameraFrame, CameraModel, PinholeCamera
 from sonar_mast3r.io.poses import invert_pose, validate_pose
 from sonar_mast3r.models.base import EncodedImage, PairPrediction, PointmapModel
@@ -689,17 +689,23 @@ class Pipeline:
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Metric map: points (M, 3) float32 world, colours (M, 3) uint8, keyframe id (M,).
 
-        Every keyframe pixel with ``C̄ > conf`` (default ``export_conf``), less, when
-        ``keyframes.free_space_margin`` is set and ``free_space``, the points that another
+        Every keyframe pixel with ``C̄ > conf`` (default ``export_conf``), less those on a
+        depth edge when ``keyframes.depth_edge_rel`` is set
+        (:func:`~sonar_mast3r.fusion.visibility.depth_edges`), and, when
+        ``keyframes.free_space_margin`` is set and ``free_space``, less the points that another
         keyframe seeing them from no farther away saw through by more than that margin
         (:meth:`seen_through`).
         """
         conf = self.config.keyframes.export_conf if conf is None else conf
         if free_space and self.config.keyframes.free_space_margin is not None:
             return self.drop_seen_through(self.point_cloud(conf, free_space=False), conf)[0]
+        kc = self.config.keyframes
         pts, cols, ids = [], [], []
         for kf in self.map.keyframes:
             m = (kf.C_mean > conf) & torch.isfinite(kf.X).all(-1)
+            if kc.depth_edge_rel is not None:
+                z = kf.X.reshape(1, self.H, self.W, 3)[..., 2]
+                m &= ~depth_edges(z, kc.depth_edge_radius, kc.depth_edge_rel).reshape(m.shape)
             P = sim3.act(self.world_pose(kf.keyframe_id).float(), kf.X[m].float())  # type: ignore[arg-type]
             col = self._colors.get(kf.keyframe_id)  # type: ignore[arg-type]
             if col is None:  # a keyframe's image never changes: correct it once

@@ -5,7 +5,8 @@ front of it along its ray is empty. A point that projects into such a pixel more
 margin *in front of* the pixel's depth therefore sits in space that keyframe saw through. The
 fusion uses this twice (docs/fusion.md): to keep the acoustic fill out of what the camera
 saw, and to drop the optical map's own points that a closer keyframe saw through (the skirts a
-coarse, distant view leaves next to an object's edges).
+coarse, distant view leaves next to an object's edges). :func:`depth_edges` finds a
+keyframe's own pixels that straddle a depth edge.
 
 Conventions: world points in metres; each keyframe has a rigid camera-to-world pose (rotation
 and camera centre, OpenCV camera frame) and a metric depth map ``z`` (along the optical axis,
@@ -77,3 +78,25 @@ def seen_through(
         hit = valid[b].reshape(-1)[idx] & (zb - z[sel] > margin)
         out[sel[hit]] = True
     return out
+
+
+def depth_edges(z: torch.Tensor, radius: int, rel: float) -> torch.Tensor:
+    """Mask (B, H, W) of the pixels of depth maps ``z`` (B, H, W) that straddle a depth edge.
+
+    A pixel is on an edge when the pixel ``radius`` away to its left, right, top or bottom
+    (the border pixel repeated outside the image) has a depth differing from its own by more
+    than ``rel`` times its own, or no finite depth. Flow-based depth is smoothed over a patch
+    of pixels, so beside an object's far edge such pixels get depths between the object and
+    the floor behind it: points in the air that make the object measure too large
+    (docs/fusion.md, "Depth edges"). Non-finite pixels themselves are not flagged.
+    """
+    if radius < 1 or rel <= 0:
+        raise ValueError(f"depth_edges: need radius >= 1 and rel > 0, got {radius}, {rel}")
+    H, W = z.shape[-2:]
+    r = radius
+    zp = torch.nn.functional.pad(z[:, None], (r, r, r, r), mode="replicate")[:, 0]
+    edge = torch.zeros_like(z, dtype=torch.bool)
+    for dy, dx in ((0, r), (0, -r), (r, 0), (-r, 0)):
+        n = zp[:, r + dy : r + dy + H, r + dx : r + dx + W]
+        edge |= ~((n - z).abs() <= rel * z)  # a NaN neighbour counts as an edge
+    return edge & torch.isfinite(z)
