@@ -157,6 +157,17 @@ def test_cli_run_matches_streaming_api(on_disk, tmp_path, monkeypatch) -> None:
     )
     with pytest.raises(ValueError, match="keyframe"):
         pipe.seen_through(half, 0.05, keyframe_ids=own + 1000)
+    # all other keyframes may judge (at least as many votes as the nearer ones give), and
+    # asking for more votes never removes more
+    near1 = pipe.seen_through(half, 0.05, keyframe_ids=own)
+    all1 = pipe.seen_through(half, 0.05, keyframe_ids=own, nearer=False)
+    all2 = pipe.seen_through(half, 0.05, keyframe_ids=own, nearer=False, votes=2)
+    assert near1.sum() <= all1.sum() and all2.sum() <= all1.sum() and not (all2 & ~all1).any()
+    pipe.config.keyframes.free_space_judges = "all"
+    pipe.config.keyframes.free_space_votes = 2
+    assert 0.98 * len(pts) <= len(pipe.point_cloud()[0]) <= len(pts)
+    pipe.config.keyframes.free_space_judges = "nearer"
+    pipe.config.keyframes.free_space_votes = 1
 
     # depth_edge_rel: the map loses exactly its keyframes' depth-edge pixels
     pipe.config.keyframes.free_space_margin = None

@@ -56,6 +56,23 @@ def test_only_other_keyframes_at_least_as_close_judge_the_maps_own_points():
     ).shape == (0,)
 
 
+def test_votes_and_all_judges():
+    # keyframes 0 and 1 near (0.5 m), 2 far (1.0 m); a point 5 cm above the floor
+    R, c, depth, valid = _views([0.5, 0.5, 1.0])
+    p = torch.tensor([[0.0, 0.0, 0.05]], dtype=torch.float64)
+    args = (R, c, depth, valid, K, 0.03)
+    assert seen_through(p, *args, votes=3)  # all three saw through it
+    assert not seen_through(p, *args, votes=4)
+    # from near keyframe 0: only keyframe 1 is as close; "all" lets the far one judge too
+    src = torch.tensor([0])
+    assert seen_through(p, *args, source=src, votes=1)
+    assert not seen_through(p, *args, source=src, votes=2)
+    assert seen_through(p, *args, source=src, nearer=False, votes=2)
+    assert not seen_through(p, *args, source=src, nearer=False, votes=3)  # never its own
+    with pytest.raises(ValueError, match="votes"):
+        seen_through(p, *args, votes=0)
+
+
 def test_depth_edges_flag_the_pixels_within_the_radius_of_a_step_only():
     # a box top at 0.5 m on a floor at 0.6 m (columns 20..) plus a gently tilted floor row
     z = torch.full((1, H, W), 0.6, dtype=torch.float64)

@@ -9,7 +9,9 @@ thresholds:
 keyframes:
   track_min_baseline: 0.04   # m: closer frames give the triangulating backend no parallax (C = 1)
   keyframe_scale: acoustic   # a new keyframe starts at s_m X_ff: no s_p chain (docs/fusion.md)
-  free_space_margin: 0.03    # m: drop map points a closer keyframe saw through (docs/fusion.md)
+  free_space_margin: 0.03    # m: drop map points that keyframes saw through (docs/fusion.md)
+  free_space_judges: all     # ... any other keyframe, nearer or not,
+  free_space_votes: 2        # ... but two of them: one wrong keyframe cannot erase the map
   depth_edge_rel: 0.05       # drop map pixels 5 % off their neighbours 3 px away: flow skirts
 graph:
   world_poses: arm           # the backend triangulates with the arm's poses: keep them (docs/fusion.md)

@@ -153,6 +153,14 @@ class KeyframeConfig(_Cfg):
         description="a map point that another keyframe, seeing it from no farther away, saw "
         "through by more than this [m] is left out (null: keep every point; docs/fusion.md)",
     )
+    free_space_judges: Literal["nearer", "all"] = Field(
+        "nearer",
+        description="who judges a map point for free_space_margin: the other keyframes that "
+        "see it from no farther away (nearer) or all other keyframes (all)",
+    )
+    free_space_votes: int = Field(
+        1, ge=1, description="keyframes that must have seen through a map point to drop it"
+    )
     depth_edge_rel: float | None = Field(
         None,
         gt=0,

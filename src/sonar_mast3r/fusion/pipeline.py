@@ -692,9 +692,8 @@ class Pipeline:
         Every keyframe pixel with ``C̄ > conf`` (default ``export_conf``), less those on a
         depth edge when ``keyframes.depth_edge_rel`` is set
         (:func:`~sonar_mast3r.fusion.visibility.depth_edges`), and, when
-        ``keyframes.free_space_margin`` is set and ``free_space``, less the points that another
-        keyframe seeing them from no farther away saw through by more than that margin
-        (:meth:`seen_through`).
+        ``keyframes.free_space_margin`` is set and ``free_space``, less the points that other
+        keyframes saw through by more than that margin (:meth:`drop_seen_through`).
         """
         conf = self.config.keyframes.export_conf if conf is None else conf
         if free_space and self.config.keyframes.free_space_margin is not None:
@@ -762,13 +761,23 @@ class Pipeline:
         self, cloud: tuple[np.ndarray, np.ndarray, np.ndarray], conf: float | None = None
     ) -> tuple[tuple[np.ndarray, np.ndarray, np.ndarray], int]:
         """``cloud`` (points, colours, keyframe ids, as :meth:`point_cloud` with
-        ``free_space=False``) less the points another keyframe, seeing them from no farther
-        away, saw through by more than ``keyframes.free_space_margin``; and how many went."""
+        ``free_space=False``) less the points that other keyframes saw through by more than
+        ``keyframes.free_space_margin``, and how many went: at least ``free_space_votes`` of
+        them, among those that see the point from no farther away (``free_space_judges:
+        nearer``) or among all (``all``)."""
         margin = self.config.keyframes.free_space_margin
         if margin is None:
             return cloud, 0
         pts, cols, ids = cloud
-        keep = ~self.seen_through(pts, margin, conf, keyframe_ids=ids)
+        kc = self.config.keyframes
+        keep = ~self.seen_through(
+            pts,
+            margin,
+            conf,
+            keyframe_ids=ids,
+            nearer=kc.free_space_judges == "nearer",
+            votes=kc.free_space_votes,
+        )
         return (pts[keep], cols[keep], ids[keep]), int((~keep).sum())
 
     def _views(self, conf: float) -> tuple[torch.Tensor, ...]:
@@ -794,6 +803,8 @@ class Pipeline:
         conf: float | None = None,
         *,
         keyframe_ids: np.ndarray | None = None,
+        nearer: bool = True,
+        votes: int = 1,
     ) -> np.ndarray:
         """Boolean mask (N,): the points (N, 3, world, metres) that some keyframe's camera saw
         through, i.e. that project into a keyframe pixel with confidence ``C̄ > conf`` (default
@@ -803,7 +814,8 @@ class Pipeline:
         That pixel's ray crossed the point's place on its way to a surface farther away, so the
         camera reports free space there (used to keep the acoustic fill out of what the camera
         saw). ``keyframe_ids`` (N,): the points are the map's own (:meth:`point_cloud`'s ids);
-        then only the other keyframes that see a point from no farther away judge it.
+        then only the other keyframes judge it, and with ``nearer`` only those that see it from
+        no farther away. ``votes``: how many keyframes must have seen through a point.
         """
         conf = self.config.keyframes.export_conf if conf is None else conf
         if not self.map.keyframes:
@@ -817,7 +829,11 @@ class Pipeline:
             if len(source) and not (0 <= int(source.min()) <= int(source.max()) < len(self.map)):
                 raise ValueError("keyframe_ids names a keyframe the map does not have")
         R, c, z, ok, K = self._views(conf)
-        return seen_through(pts, R, c, z, ok, K, margin, source=source).cpu().numpy()
+        return (
+            seen_through(pts, R, c, z, ok, K, margin, source=source, nearer=nearer, votes=votes)
+            .cpu()
+            .numpy()
+        )
 
     def summary(self) -> dict[str, Any]:
         modes: dict[str, int] = {}

@@ -4,7 +4,7 @@ A confident keyframe pixel says two things: there is a surface at its depth, and
 front of it along its ray is empty. A point that projects into such a pixel more than a
 margin *in front of* the pixel's depth therefore sits in space that keyframe saw through. The
 fusion uses this twice (docs/fusion.md): to keep the acoustic fill out of what the camera
-saw, and to drop the optical map's own points that a closer keyframe saw through (the skirts a
+saw, and to drop the optical map's own points that other keyframes saw through (the skirts a
 coarse, distant view leaves next to an object's edges). :func:`depth_edges` finds a
 keyframe's own pixels that straddle a depth edge.
 
@@ -29,8 +29,10 @@ def seen_through(
     margin: float,
     *,
     source: torch.Tensor | None = None,
+    nearer: bool = True,
+    votes: int = 1,
 ) -> torch.Tensor:
-    """Mask (N,) of the points some keyframe saw through (module docstring).
+    """Mask (N,) of the points at least ``votes`` keyframes saw through (module docstring).
 
     Args:
         points: (N, 3) world points.
@@ -41,18 +43,23 @@ def seen_through(
         K: (3, 3) pinhole intrinsics shared by the keyframes.
         margin: metres the pixel's depth must exceed the point's depth by.
         source: optional (N,) long, the keyframe each point comes from. Then a keyframe does
-            not judge its own points, and only keyframes that see the point from no farther
-            away (z no larger than in its own keyframe) do, so a coarser view cannot remove
-            a finer view's detail.
+            not judge its own points, and with ``nearer`` only keyframes that see the point
+            from no farther away (z no larger than in its own keyframe) do, so a coarser view
+            cannot remove a finer view's detail.
+        nearer: with ``source``, the "no farther away" rule above (ignored without it).
+        votes: how many keyframes must have seen through a point (more than one: a single
+            keyframe with a wrong depth cannot remove correct points).
 
     Returns:
         (N,) bool on ``points``' device.
     """
+    if votes < 1:
+        raise ValueError(f"seen_through: votes must be >= 1, got {votes}")
     N = points.shape[0]
     B, H, W = depth.shape
-    out = torch.zeros(N, dtype=torch.bool, device=points.device)
     if N == 0 or B == 0:
-        return out
+        return torch.zeros(N, dtype=torch.bool, device=points.device)
+    count = torch.zeros(N, dtype=torch.int32, device=points.device)
     dt = points.dtype
     R, c, K = R.to(points.device, dt), c.to(points.device, dt), K.to(points.device, dt)
     depth = depth.to(points.device, dt)
@@ -71,13 +78,15 @@ def seen_through(
         v = torch.round(K[1, 1] * q[:, 1] / zs + K[1, 2])
         ok = front & (u >= 0) & (u < W) & (v >= 0) & (v < H)
         if source is not None:
-            ok &= (source != b) & (z <= own_z)  # type: ignore[operator]
+            ok &= source != b
+            if nearer:
+                ok &= z <= own_z  # type: ignore[operator]
         sel = torch.nonzero(ok).squeeze(1)
         idx = (v[sel] * W + u[sel]).long()
         zb = depth[b].reshape(-1)[idx]
         hit = valid[b].reshape(-1)[idx] & (zb - z[sel] > margin)
-        out[sel[hit]] = True
-    return out
+        count[sel[hit]] += 1
+    return count >= votes
 
 
 def depth_edges(z: torch.Tensor, radius: int, rel: float) -> torch.Tensor:
