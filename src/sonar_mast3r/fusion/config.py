@@ -150,8 +150,8 @@ class KeyframeConfig(_Cfg):
     free_space_margin: float | None = Field(
         None,
         gt=0,
-        description="a map point that another keyframe, seeing it from no farther away, saw "
-        "through by more than this [m] is left out (null: keep every point; docs/fusion.md)",
+        description="a map point that other keyframes (free_space_judges, free_space_votes) "
+        "saw through by more than this [m] is left out (null: keep every point; docs/fusion.md)",
     )
     free_space_judges: Literal["nearer", "all"] = Field(
         "nearer",
