@@ -15,5 +15,7 @@ keyframes:
   depth_edge_rel: 0.05       # drop map pixels 5 % off their neighbours 3 px away: flow skirts
 graph:
   world_poses: arm           # the backend triangulates with the arm's poses: keep them (docs/fusion.md)
+refine:
+  prior: 0.01                # 10x the default: a weaker tilt per keyframe (docs/fusion.md)
 scale:
   refine_estimator: median   # s_p from the median distance ratio: least squares shrinks it (docs/fusion.md)
