@@ -695,10 +695,10 @@ class Pipeline:
         ``keyframes.free_space_margin`` is set and ``free_space``, less the points that other
         keyframes saw through by more than that margin (:meth:`drop_seen_through`).
         """
-        conf = self.config.keyframes.export_conf if conf is None else conf
-        if free_space and self.config.keyframes.free_space_margin is not None:
-            return self.drop_seen_through(self.point_cloud(conf, free_space=False), conf)[0]
         kc = self.config.keyframes
+        conf = kc.export_conf if conf is None else conf
+        if free_space and kc.free_space_margin is not None:
+            return self.drop_seen_through(self.point_cloud(conf, free_space=False), conf)[0]
         pts, cols, ids = [], [], []
         for kf in self.map.keyframes:
             m = (kf.C_mean > conf) & torch.isfinite(kf.X).all(-1)
@@ -765,14 +765,13 @@ class Pipeline:
         ``keyframes.free_space_margin``, and how many went: at least ``free_space_votes`` of
         them, among those that see the point from no farther away (``free_space_judges:
         nearer``) or among all (``all``)."""
-        margin = self.config.keyframes.free_space_margin
-        if margin is None:
+        kc = self.config.keyframes
+        if kc.free_space_margin is None:
             return cloud, 0
         pts, cols, ids = cloud
-        kc = self.config.keyframes
         keep = ~self.seen_through(
             pts,
-            margin,
+            kc.free_space_margin,
             conf,
             keyframe_ids=ids,
             nearer=kc.free_space_judges == "nearer",
