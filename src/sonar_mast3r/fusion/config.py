@@ -199,11 +199,12 @@ class FallbackConfig(_Cfg):
     min_points: int = Field(100, ge=0, description="optical map points below which it applies")
     surface_spacing: float = Field(0.01, gt=0, description="metres between acoustic points")
     fill_distance: float | None = Field(
-        0.05,
+        0.10,
         gt=0,
         description="with mode 'acoustic' and an optical map: acoustic surface points farther "
         "than this [m] from every optical point are added to the map (what the camera did not "
-        "see); null: the optical map alone",
+        "see); two 5 cm voxels, the acoustic surface's own error around small objects; null: "
+        "the optical map alone",
     )
     fill_free_margin: float | None = Field(
         0.05,
