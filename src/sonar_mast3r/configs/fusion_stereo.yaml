@@ -13,8 +13,10 @@ keyframes:
   free_space_judges: all     # ... any other keyframe, nearer or not,
   free_space_votes: 2        # ... but two of them: one wrong keyframe cannot erase the map
   depth_edge_rel: 0.05       # drop map pixels 5 % off their neighbours 3 px away: flow skirts
+  update_floor: 1.0          # C = 1 pixels (no depth, a filled-in value) do not move the average
 graph:
   world_poses: arm           # the backend triangulates with the arm's poses: keep them (docs/fusion.md)
+  sigma_dist: 0.03           # m: the distance residual on (10 leaves it out; docs/fusion.md)
 refine:
   prior: 0.01                # 10x the default: a weaker tilt per keyframe (docs/fusion.md)
 scale:

@@ -142,6 +142,12 @@ class GraphConfig(_Cfg):
 class KeyframeConfig(_Cfg):
     filtering_mode: Literal["weighted_pointmap", "recent", "first"] = "weighted_pointmap"
     export_conf: float = Field(1.5, ge=0, description="points with C̄ > this go to the map")
+    update_floor: float | None = Field(
+        None,
+        ge=0,
+        description="weighted_pointmap weighs an observation by C - this (None: by C, the "
+        "spec); 1 for the stereo backend, whose C = 1 pixels carry no depth (docs/fusion.md)",
+    )
     keyframe_scale: Literal["refined", "acoustic"] = Field(
         "refined",
         description="a new keyframe's pointmap: s_m s_p X_ff (refined to the reference "

@@ -42,6 +42,9 @@ class FrameState:
     keyframe_id: int | None = None
     D_A: torch.Tensor | None = None
     """Acoustic depth (H, W) rendered at ``T_WC`` (kept for keyframes: edge scale estimates)."""
+    W: torch.Tensor | None = None
+    """(n,) weight of ``X`` in the running average when a confidence floor is set (the sum of
+    the observations' ``C - floor``); ``None`` until the first such update."""
 
     @property
     def C_mean(self) -> torch.Tensor:
@@ -52,20 +55,43 @@ class FrameState:
     def mean_confidence(self) -> float:
         return float(self.C_mean.mean())
 
-    def update(self, X_new: torch.Tensor, C_new: torch.Tensor, mode: FilteringMode) -> None:
-        """Fuse a new observation of this frame's pixels (spec §2.2), in its own camera frame."""
+    def update(
+        self,
+        X_new: torch.Tensor,
+        C_new: torch.Tensor,
+        mode: FilteringMode,
+        floor: float | None = None,
+    ) -> None:
+        """Fuse a new observation of this frame's pixels (spec §2.2), in its own camera frame.
+
+        ``X_new`` (n, 3), ``C_new`` (n,). With ``floor`` set, ``weighted_pointmap`` weighs each
+        observation by ``max(C - floor, 0)`` instead of ``C``: a pixel the backend reports at
+        the floor (the stereo backend's ``C = 1``: no depth, a filled-in value) then leaves
+        ``X`` as it is. ``C`` and ``N``, and so ``C_mean``, count every observation either way.
+        """
         ok = torch.isfinite(X_new).all(-1) & torch.isfinite(C_new)
         C_new = torch.where(ok, C_new, torch.zeros_like(C_new))
         X_new = torch.where(ok.unsqueeze(-1), X_new, self.X)
         if mode == "weighted_pointmap":
-            Csum = (self.C + C_new).clamp_min(1e-12)
-            self.X = (self.C.unsqueeze(-1) * self.X + C_new.unsqueeze(-1) * X_new) / Csum.unsqueeze(
-                -1
-            )
+            if floor is None:
+                w_old, w_new = self.C, C_new
+            else:
+                if self.W is None:
+                    self.W = (self.C - floor * self.N).clamp_min(0)
+                w_old, w_new = self.W, (C_new - floor).clamp_min(0)
+            w_sum = w_old + w_new
+            X = (w_old.unsqueeze(-1) * self.X + w_new.unsqueeze(-1) * X_new) / w_sum.clamp_min(
+                1e-12
+            ).unsqueeze(-1)
+            # No weight yet on either side: keep the first value (not a zero point).
+            self.X = torch.where((w_sum > 0).unsqueeze(-1), X, self.X)
+            if floor is not None:
+                self.W = w_sum
             self.C = self.C + C_new
             self.N += 1
         elif mode == "recent" or (mode == "first" and self.N_updates == 1):
             self.X, self.C, self.N = X_new, C_new, 1
+            self.W = None
         self.N_updates += 1
 
 

@@ -543,7 +543,8 @@ class Pipeline:
         else:
             Tm = torch.as_tensor(T_kf, dtype=torch.float32, device=self.device)
             X_in_k = (s * X_kf) @ Tm[:3, :3].T + Tm[:3, 3]
-            ref.update(X_in_k, C_kf, self.config.keyframes.filtering_mode)
+            kc = self.config.keyframes
+            ref.update(X_in_k, C_kf, kc.filtering_mode, kc.update_floor)
             new_kf = min(a_match, a_unique) < th.tau_k
         self.mode = "track"
         timer.lap("fuse")
