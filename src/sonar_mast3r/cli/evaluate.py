@@ -8,6 +8,10 @@ import typer
 
 from sonar_mast3r.errors import ConfigError
 
+# the benchmark's methods (sonar_mast3r.eval.benchmark.METHODS; not imported here, to keep
+# the CLI's start light)
+_METHODS = "sonar-mast3r,acoustic-only,optical-only"
+
 
 def register(app: typer.Typer) -> None:
     """Add ``evaluate``, ``benchmark`` (group) and ``demo`` to ``app``."""
@@ -118,34 +122,59 @@ def benchmark_turbidity(
     stereo_config: str | None = typer.Option(
         None, help="Stereo backend YAML or preset (stereo, stereo_fast; with --backend stereo)."
     ),
-    seed: int = typer.Option(0, help="Simulator seed."),
+    seed: list[int] = typer.Option(
+        [0],
+        help="Simulator seed; repeat it (--seed 0 --seed 1 --seed 2) for one benchmark per "
+        "seed in DIR/seed-<S>/ and a summary over them in DIR/summary.md.",
+    ),
     presets: str = typer.Option("ABCDEFGH", help="Turbidity presets to run (letters A..H)."),
+    methods: str = typer.Option(
+        _METHODS, help="Comma-separated methods to run (a subset of the default)."
+    ),
     quick: bool = typer.Option(
-        False, "--quick", help="Small scene (4 objects, short passes) for a fast check."
+        False, "--quick", help="Small scene (3 objects, short passes) for a fast check."
     ),
     device: str = typer.Option("auto", help="cpu, cuda or auto."),
 ) -> None:
     """Simulate presets A..H (geometry once, turbidity re-shaded), run Sonar-MASt3R and the
     acoustic-only and optical-only baselines on each, evaluate them, and write
     turbidity.md / turbidity.json (per preset and method: mean object-size error, scale bias,
-    Chamfer, completeness, reconstruction produced) and turbidity.png (error against NTU)."""
-    from sonar_mast3r.eval.benchmark import BenchmarkConfig, run_turbidity_benchmark
+    Chamfer, completeness, reconstruction produced) and turbidity.png (error against NTU).
+    With several seeds: one such benchmark per seed, and summary.md / summary.json /
+    summary.png with the mean and range over the seeds and the means over presets A-D and
+    E-H."""
+    from sonar_mast3r.eval.benchmark import (
+        METHODS,
+        BenchmarkConfig,
+        run_turbidity_benchmark,
+        run_turbidity_seeds,
+    )
 
     if backend not in ("stereo", "mast3r"):
         raise ConfigError(f"--backend must be stereo or mast3r, not {backend!r}")
     bad = set(presets.upper()) - set("ABCDEFGH")
     if bad:
         raise ConfigError(f"--presets: unknown letters {sorted(bad)} (use A..H)")
+    chosen = tuple(m.strip() for m in methods.split(",") if m.strip())
+    unknown = [m for m in chosen if m not in METHODS]
+    if unknown or not chosen:
+        raise ConfigError(f"--methods: unknown {unknown or methods!r} (use {', '.join(METHODS)})")
+    if len(set(seed)) != len(seed):
+        raise ConfigError(f"--seed: each seed once, got {seed}")
     cfg = BenchmarkConfig(
         backend=backend,
         checkpoint=checkpoint,
         stereo_config=stereo_config,
-        seed=seed,
+        seed=seed[0],
         presets=tuple(presets.upper()),
+        methods=chosen,
         quick=quick,
         device=device,
     )
-    run_turbidity_benchmark(cfg, out)
+    if len(seed) == 1:
+        run_turbidity_benchmark(cfg, out)
+    else:
+        run_turbidity_seeds(cfg, list(seed), out)
 
 
 def demo(

@@ -5,6 +5,12 @@ One geometry and trajectory pair is simulated and its camera pass re-shaded at e
 does not see turbidity, spec-simulator §4.9). Per preset: Sonar-MASt3R
 (:func:`sonar_mast3r.eval.demo.run_fusion`), the acoustic-only and the optical-only baselines,
 each scored by :func:`sonar_mast3r.eval.evaluate.evaluate_run` against the shared ground truth.
+
+With several simulator seeds (:func:`run_turbidity_seeds`) each seed is one such benchmark in
+its own folder, and :func:`summarize_seeds` condenses them: per preset and method the mean and
+the range over the seeds, and per method the mean over the runs of the preset groups A-D and
+E-H (the issue's targets are stated on those groups). A single seed moves a preset's size
+error by 10 points either way, so claims are made on several.
 """
 
 from __future__ import annotations
@@ -12,7 +18,7 @@ from __future__ import annotations
 import copy
 import time
 import traceback
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Literal
 
@@ -59,6 +65,8 @@ class Row:
     fscore_2cm_objects: float | None
     seconds: float
     note: str = ""
+    objects: dict[str, float | None] = field(default_factory=dict)
+    """Signed size error [%] per ground-truth object (None: not detected or no map)."""
 
 
 def _f(x: float | None) -> float | None:
@@ -83,6 +91,10 @@ def row_of(preset: str, ntu: float, res: EvalResult, seconds: float, note: str =
         _f(obj.fscore.get("2cm")) if obj else None,
         round(seconds, 1),
         note,
+        {
+            r.name: _f(100 * r.rel_error) if res.produced and r.detected else None
+            for r in (sizes.rows if sizes else [])
+        },
     )
 
 
@@ -267,6 +279,248 @@ def run_turbidity_benchmark(cfg: BenchmarkConfig, out: str | Path) -> list[Row]:
         "",
     ]
     write_text(out / "turbidity.md", "\n".join(md))
-    console.print(table_markdown(rows))
+    console.print(table_markdown(rows), markup=False, soft_wrap=True)
     console.print(f"wrote {out / 'turbidity.md'}, {out / 'turbidity.png'}")
     return rows
+
+
+# The issue's targets: mean object-size error at the clearer and the murkier presets.
+PRESET_GROUPS: dict[str, str] = {"A-D": "ABCD", "E-H": "EFGH"}
+
+
+@dataclass
+class Spread:
+    """Mean, minimum and maximum of one figure over seeds (or runs)."""
+
+    mean: float
+    min: float
+    max: float
+    n: int
+
+    @classmethod
+    def of(cls, values: list[float | None]) -> Spread | None:
+        v = [x for x in values if x is not None]
+        return cls(float(np.mean(v)), float(min(v)), float(max(v)), len(v)) if v else None
+
+
+@dataclass
+class SeedRow:
+    """One preset and method over several simulator seeds."""
+
+    preset: str
+    ntu: float
+    method: str
+    seeds: list[int]
+    produced: int
+    """Seeds that gave a reconstruction."""
+    detected: int
+    """Objects detected, summed over the seeds."""
+    objects_total: int
+    size_error_pct: Spread | None
+    """Mean |object-size error| [%] over the seeds that gave a reconstruction."""
+    scale_bias_pct: Spread | None
+    chamfer_mm: Spread | None
+    per_seed: dict[int, tuple[float | None, float | None]]
+    """Seed -> (mean size error [%], Chamfer-L1 [mm]); None where there was no map."""
+    objects: dict[str, Spread | None]
+    """Object -> signed size error [%] over the seeds where it was detected."""
+
+
+def summarize_seeds(rows_by_seed: dict[int, list[Row]]) -> list[SeedRow]:
+    """Condense per-seed benchmark tables into one row per (preset, method).
+
+    Rows keep the order of their first appearance; a (preset, method) that some seeds did not
+    run counts only the seeds that did. NTU is the first seed's (the presets fix it).
+    """
+    groups: dict[tuple[str, str], list[tuple[int, Row]]] = {}
+    for seed, rows in rows_by_seed.items():
+        for r in rows:
+            groups.setdefault((r.preset, r.method), []).append((seed, r))
+    out = []
+    for (preset, method), runs in groups.items():
+        made = [r for _, r in runs if r.produced]
+        names = list(dict.fromkeys(k for _, r in runs for k in r.objects))
+        out.append(
+            SeedRow(
+                preset=preset,
+                ntu=runs[0][1].ntu,
+                method=method,
+                seeds=[s for s, _ in runs],
+                produced=len(made),
+                detected=sum(r.n_detected for _, r in runs),
+                objects_total=sum(r.n_objects for _, r in runs),
+                size_error_pct=Spread.of([r.mean_size_error_pct for r in made]),
+                scale_bias_pct=Spread.of([r.scale_bias_pct for r in made]),
+                chamfer_mm=Spread.of([r.chamfer_mm for r in made]),
+                per_seed={s: (r.mean_size_error_pct, r.chamfer_mm) for s, r in runs},
+                objects={n: Spread.of([r.objects.get(n) for _, r in runs]) for n in names},
+            )
+        )
+    return out
+
+
+def group_means(
+    stats: list[SeedRow], groups: dict[str, str] | None = None
+) -> dict[str, dict[str, dict[str, float | int | None]]]:
+    """Per method and preset group: the mean size error and Chamfer over all its runs.
+
+    A run is one (preset, seed); runs without a reconstruction are counted, not averaged
+    (``runs`` against ``with_map``). Returns ``{method: {group: {"runs", "with_map",
+    "size_error_pct", "chamfer_mm"}}}``, groups without any run of the method left out.
+    """
+    groups = PRESET_GROUPS if groups is None else groups
+    runs: dict[tuple[str, str], list[tuple[float | None, float | None]]] = {}
+    for st in stats:
+        for name, letters in groups.items():
+            if st.preset in letters:
+                runs.setdefault((st.method, name), []).extend(st.per_seed.values())
+    out: dict[str, dict[str, dict[str, float | int | None]]] = {}
+    for (method, name), vals in runs.items():
+        sizes = [v[0] for v in vals if v[0] is not None]
+        chamfers = [v[1] for v in vals if v[1] is not None]
+        out.setdefault(method, {})[name] = {
+            "runs": len(vals),
+            "with_map": sum(v != (None, None) for v in vals),
+            "size_error_pct": float(np.mean(sizes)) if sizes else None,
+            "chamfer_mm": float(np.mean(chamfers)) if chamfers else None,
+        }
+    return out
+
+
+def seeds_markdown(stats: list[SeedRow], groups: dict[str, str] | None = None) -> str:
+    """The multi-seed summary: the group means, then one row per preset and method."""
+
+    def sp(x: Spread | None, spec: str) -> str:
+        if x is None:
+            return "–"
+        return f"{format(x.mean, spec)} ({format(x.min, spec)}..{format(x.max, spec)})"
+
+    def fmt(x, spec):
+        return "–" if x is None else format(x, spec)
+
+    seeds = sorted({s for st in stats for s in st.seeds})
+    lines = [
+        "| method | presets | runs | with a map | mean size error [%] | mean Chamfer-L1 [mm] |",
+        "|---|---|---:|---:|---:|---:|",
+    ]
+    for method, per_group in group_means(stats, groups).items():
+        for name, g in per_group.items():
+            lines.append(
+                f"| {method} | {name} | {g['runs']} | {g['with_map']} | "
+                f"{fmt(g['size_error_pct'], '.1f')} | {fmt(g['chamfer_mm'], '.1f')} |"
+            )
+    lines += [
+        "",
+        "Per preset: the mean over the seeds with a map (minimum..maximum); per seed: size "
+        "error / Chamfer.",
+        "",
+        "| preset | NTU | method | maps | objects detected | size error [%] | scale bias [%] | "
+        "Chamfer-L1 [mm] | " + " | ".join(f"seed {s}" for s in seeds) + " |",
+        "|---|---:|---|---:|---:|---:|---:|---:|" + "---|" * len(seeds),
+    ]
+    for st in stats:
+        cells = []
+        for s in seeds:
+            if s not in st.per_seed:
+                cells.append("")
+                continue
+            size, chamfer = st.per_seed[s]
+            cells.append(
+                "no map"
+                if size is None and chamfer is None
+                else f"{fmt(size, '.1f')} / {fmt(chamfer, '.1f')}"
+            )
+        lines.append(
+            f"| {st.preset} | {st.ntu:g} | {st.method} | {st.produced}/{len(st.seeds)} | "
+            f"{st.detected}/{st.objects_total} | {sp(st.size_error_pct, '.1f')} | "
+            f"{sp(st.scale_bias_pct, '+.1f')} | {sp(st.chamfer_mm, '.1f')} | "
+            + " | ".join(cells)
+            + " |"
+        )
+    names = list(dict.fromkeys(n for st in stats for n in st.objects))
+    if names:
+        lines += [
+            "",
+            "Signed size error per object [%], mean over the seeds where it was detected "
+            "(minimum..maximum):",
+            "",
+            "| preset | method | " + " | ".join(names) + " |",
+            "|---|---|" + "---:|" * len(names),
+        ]
+        for st in stats:
+            if st.produced:
+                lines.append(
+                    f"| {st.preset} | {st.method} | "
+                    + " | ".join(sp(st.objects.get(n), "+.1f") for n in names)
+                    + " |"
+                )
+    return "\n".join(lines)
+
+
+def run_turbidity_seeds(cfg: BenchmarkConfig, seeds: list[int], out: str | Path) -> list[SeedRow]:
+    """The benchmark once per seed into ``out/seed-<S>/``, then ``out/summary.md``,
+    ``out/summary.json`` and ``out/summary.png`` over the seeds."""
+    from rich.console import Console
+
+    from sonar_mast3r.eval.report import plot_turbidity
+    from sonar_mast3r.io.atomic import write_json, write_text
+
+    if not seeds:
+        raise ValueError("run_turbidity_seeds: no seeds")
+    if len(set(seeds)) != len(seeds):
+        raise ValueError(f"run_turbidity_seeds: seeds repeat: {seeds}")
+    out = Path(out)
+    console = Console()
+    rows_by_seed: dict[int, list[Row]] = {}
+    for seed in seeds:
+        console.rule(f"[bold]seed {seed}")
+        rows_by_seed[seed] = run_turbidity_benchmark(
+            cfg.model_copy(update={"seed": seed}), out / f"seed-{seed}"
+        )
+        stats = summarize_seeds(rows_by_seed)  # after every seed: a cut-off sweep keeps its part
+        write_json(
+            out / "summary.json",
+            {
+                "config": cfg.model_dump(mode="json", exclude={"seed"}),
+                "seeds": list(rows_by_seed),
+                "groups": group_means(stats),
+                "rows": [asdict(st) for st in stats],
+            },
+        )
+    series: dict[str, list] = {}
+    bands: dict[str, list] = {}
+    for st in stats:
+        c = st.chamfer_mm
+        e = st.size_error_pct
+        series.setdefault(st.method, []).append(
+            (st.ntu, e.mean if e else None, c.mean / 1000 if c else None)
+        )
+        bands.setdefault(st.method, []).append(
+            (
+                st.ntu,
+                (e.min, e.max) if e else None,
+                (c.min / 1000, c.max / 1000) if c else None,
+            )
+        )
+    plot_turbidity(
+        series,
+        out / "summary.png",
+        title=f"Mean over seeds {', '.join(map(str, seeds))} (band: minimum..maximum)",
+        bands=bands,
+    )
+    md = [
+        "# Turbidity benchmark over seeds",
+        "",
+        f"Backend: {cfg.backend}"
+        + (f" ({cfg.stereo_config})" if cfg.stereo_config else "")
+        + f"; seeds {', '.join(map(str, seeds))}; each seed's own table in `seed-<S>/`.",
+        "",
+        seeds_markdown(stats),
+        "",
+        "![error against turbidity over seeds](summary.png)",
+        "",
+    ]
+    write_text(out / "summary.md", "\n".join(md))
+    console.print(seeds_markdown(stats), markup=False, soft_wrap=True)
+    console.print(f"wrote {out / 'summary.md'}, {out / 'summary.png'}")
+    return stats

@@ -165,11 +165,14 @@ def plot_turbidity(
     series: dict[str, list[tuple[float, float | None, float | None]]],
     path: str | Path,
     title: str = "Object-size error and Chamfer distance against turbidity",
+    bands: dict[str, list[tuple[float, tuple | None, tuple | None]]] | None = None,
 ) -> Path:
     """Two panels against NTU: mean |size error| [%] and Chamfer-L1 [mm], one line per method.
 
     ``series[method]`` holds ``(ntu, mean_size_error_pct or None, chamfer_m or None)``;
-    None (no reconstruction) is drawn as a cross on the x axis.
+    None (no reconstruction) is drawn as a cross on the x axis. ``bands[method]``, when
+    given, holds ``(ntu, (lo, hi) size error or None, (lo, hi) chamfer_m or None)``, drawn
+    as a shaded range around the line (e.g. the spread over simulator seeds).
     """
     plt = _plt()
     path = Path(path)
@@ -180,6 +183,12 @@ def plot_turbidity(
         for ax, k, scale in ((axes[0], 1, 1.0), (axes[1], 2, 1000.0)):
             v = np.array([np.nan if p[k] is None else p[k] * scale for p in pts], float)
             (line,) = ax.plot(ntu, v, "o-", label=method)
+            if bands and method in bands:
+                b = sorted(bands[method], key=lambda q: q[0])
+                lo = np.array([np.nan if q[k] is None else q[k][0] * scale for q in b], float)
+                hi = np.array([np.nan if q[k] is None else q[k][1] * scale for q in b], float)
+                x = np.array([q[0] for q in b])
+                ax.fill_between(x, lo, hi, color=line.get_color(), alpha=0.2, lw=0)
             miss = ~np.isfinite(v)
             if miss.any():
                 ax.plot(
