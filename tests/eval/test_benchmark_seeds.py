@@ -108,3 +108,35 @@ def test_benchmark_cli_rejects_bad_options_before_simulating(tmp_path, args, mes
     assert res.exit_code != 0
     assert isinstance(res.exception, ConfigError) and message in str(res.exception)
     assert not out.exists()  # nothing simulated, nothing written
+
+
+def test_run_over_seeds_writes_one_folder_per_seed_and_the_summary(
+    tmp_path, monkeypatch, rows_by_seed
+):
+    """The orchestration, with each seed's benchmark replaced by its known rows (a test
+    double: the benchmark itself runs in minutes, see docs/evaluation.md)."""
+    import json
+
+    from sonar_mast3r.eval import benchmark as bm
+
+    calls = []
+
+    def one_seed(cfg, out):
+        calls.append((cfg.seed, out))
+        out.mkdir(parents=True)
+        return rows_by_seed[cfg.seed]
+
+    monkeypatch.setattr(bm, "run_turbidity_benchmark", one_seed)
+    cfg = bm.BenchmarkConfig(quick=True, presets=tuple("ACE"))
+    stats = bm.run_turbidity_seeds(cfg, [0, 1], tmp_path)
+    assert calls == [(0, tmp_path / "seed-0"), (1, tmp_path / "seed-1")]
+    assert len(stats) == 4
+    summary = json.loads((tmp_path / "summary.json").read_text())
+    assert summary["seeds"] == [0, 1]
+    assert summary["groups"]["sonar-mast3r"]["A-D"]["size_error_pct"] == pytest.approx(8.0)
+    md = (tmp_path / "summary.md").read_text()
+    assert md.startswith("# Turbidity benchmark over seeds")
+    assert "seeds 0, 1" in md and "![error against turbidity](summary.png)" in md
+    assert (tmp_path / "summary.png").stat().st_size > 10_000
+    with pytest.raises(ValueError, match="repeat"):
+        bm.run_turbidity_seeds(cfg, [1, 1], tmp_path / "again")

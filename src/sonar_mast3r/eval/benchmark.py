@@ -261,27 +261,31 @@ def run_turbidity_benchmark(cfg: BenchmarkConfig, out: str | Path) -> list[Row]:
         chamfer = None if r.chamfer_mm is None else r.chamfer_mm / 1000
         series.setdefault(r.method, []).append((r.ntu, r.mean_size_error_pct, chamfer))
     plot_turbidity(series, out / "turbidity.png")
+    _publish(
+        out / "turbidity", "Turbidity benchmark", cfg, f"seed {cfg.seed}", table_markdown(rows)
+    )
+    return rows
+
+
+def _publish(stem: Path, title: str, cfg: BenchmarkConfig, seeds: str, table: str) -> None:
+    """Write ``stem.md`` (title, set-up line, table, the ``stem.png`` plot) and print it."""
+    from rich.console import Console
+
+    from sonar_mast3r.eval.demo import DemoConfig
+    from sonar_mast3r.io.atomic import write_text
+
     scene = (
         f"demo ({len(DemoConfig().objects)} objects, {DemoConfig().camera_rate_hz:g} Hz camera)"
         if cfg.quick
         else f"10 objects, {cfg.camera_rate_hz:g} Hz camera"
     )
-    md = [
-        "# Turbidity benchmark",
-        "",
-        f"Backend: {cfg.backend}"
-        + (f" ({cfg.stereo_config})" if cfg.stereo_config else "")
-        + f"; seed {cfg.seed}; scene: {scene}.",
-        "",
-        table_markdown(rows),
-        "",
-        "![error against turbidity](turbidity.png)",
-        "",
-    ]
-    write_text(out / "turbidity.md", "\n".join(md))
-    console.print(table_markdown(rows), markup=False, soft_wrap=True)
-    console.print(f"wrote {out / 'turbidity.md'}, {out / 'turbidity.png'}")
-    return rows
+    backend = cfg.backend + (f" ({cfg.stereo_config})" if cfg.stereo_config else "")
+    md = [f"# {title}", "", f"Backend: {backend}; {seeds}; scene: {scene}.", "", table, ""]
+    md += [f"![error against turbidity]({stem.name}.png)", ""]
+    write_text(stem.with_suffix(".md"), "\n".join(md))
+    console = Console()
+    console.print(table, markup=False, soft_wrap=True)
+    console.print(f"wrote {stem.with_suffix('.md')}, {stem.with_suffix('.png')}")
 
 
 # The issue's targets: mean object-size error at the clearer and the murkier presets.
@@ -463,7 +467,7 @@ def run_turbidity_seeds(cfg: BenchmarkConfig, seeds: list[int], out: str | Path)
     from rich.console import Console
 
     from sonar_mast3r.eval.report import plot_turbidity
-    from sonar_mast3r.io.atomic import write_json, write_text
+    from sonar_mast3r.io.atomic import write_json
 
     if not seeds:
         raise ValueError("run_turbidity_seeds: no seeds")
@@ -508,19 +512,12 @@ def run_turbidity_seeds(cfg: BenchmarkConfig, seeds: list[int], out: str | Path)
         title=f"Mean over seeds {', '.join(map(str, seeds))} (band: minimum..maximum)",
         bands=bands,
     )
-    md = [
-        "# Turbidity benchmark over seeds",
-        "",
-        f"Backend: {cfg.backend}"
-        + (f" ({cfg.stereo_config})" if cfg.stereo_config else "")
-        + f"; seeds {', '.join(map(str, seeds))}; each seed's own table in `seed-<S>/`.",
-        "",
+    listed = ", ".join(map(str, seeds))
+    _publish(
+        out / "summary",
+        "Turbidity benchmark over seeds",
+        cfg,
+        f"seeds {listed} (each seed's own table in `seed-<S>/`)",
         seeds_markdown(stats),
-        "",
-        "![error against turbidity over seeds](summary.png)",
-        "",
-    ]
-    write_text(out / "summary.md", "\n".join(md))
-    console.print(seeds_markdown(stats), markup=False, soft_wrap=True)
-    console.print(f"wrote {out / 'summary.md'}, {out / 'summary.png'}")
+    )
     return stats
