@@ -288,7 +288,7 @@ def _publish(stem: Path, title: str, cfg: BenchmarkConfig, seeds: str, table: st
     console.print(f"wrote {stem.with_suffix('.md')}, {stem.with_suffix('.png')}")
 
 
-# The targets: mean object-size error at the clearer and the murkier presets.
+# The size targets (README, docs/evaluation.md) are stated on these groups of presets.
 PRESET_GROUPS: dict[str, str] = {"A-D": "ABCD", "E-H": "EFGH"}
 
 
