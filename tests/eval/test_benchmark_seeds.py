@@ -95,6 +95,7 @@ def test_seeds_markdown_lists_groups_presets_and_objects(rows_by_seed):
         (["--methods", "sonar-mast3r,oasis"], "--methods"),
         (["--seed", "1", "--seed", "1"], "each seed once"),
         (["--presets", "AZ"], "unknown letters"),
+        (["--config", "no-such-fusion.yaml"], "no such file"),
     ],
 )
 def test_benchmark_cli_rejects_bad_options_before_simulating(tmp_path, args, message):

@@ -31,6 +31,29 @@ def test_stereo_runs_at_the_camera_resolution(tmp_path):
     assert fusion_config_file(tmp_path, "mast3r", "fusion", 256, 192) == "fusion"
 
 
+def test_a_fusion_config_of_ones_own_reaches_the_run_and_is_checked_early(tmp_path):
+    from sonar_mast3r.eval.demo import check_fusion_config
+    from sonar_mast3r.fusion.config import load_fusion_config
+
+    mine = tmp_path / "mine.yaml"
+    mine.write_text("inherit: fusion_stereo\nkeyframes: {export_conf: 2.5}\n")
+    run_dir = tmp_path / "run"
+    run_dir.mkdir()
+    cfg = load_fusion_config(fusion_config_file(run_dir, "stereo", str(mine), 256, 192))
+    assert cfg.keyframes.export_conf == 2.5
+    assert (cfg.rectify.width, cfg.rectify.height) == (256, 192)
+    assert cfg.graph.world_poses == load_fusion_config("fusion_stereo").graph.world_poses
+    check_fusion_config(mine)
+    check_fusion_config("fusion_realtime_cpu")
+    with pytest.raises(ConfigError, match="no such file and no packaged preset"):
+        check_fusion_config(tmp_path / "missing.yaml")
+    with pytest.raises(ConfigError, match="no such file"):
+        fusion_config_file(run_dir, "stereo", "fusion_stero", 256, 192)
+    mine.write_text("inherit: fusion_stereo\nkeyframes: {export_cof: 2.5}\n")
+    with pytest.raises(ConfigError, match="export_cof"):
+        check_fusion_config(mine)
+
+
 def test_stereo_config_reaches_the_backend_and_is_checked_early(tmp_path):
     from sonar_mast3r.cli.run import build_backend
     from sonar_mast3r.eval.demo import check_stereo_config
@@ -49,3 +72,16 @@ def test_stereo_config_reaches_the_backend_and_is_checked_early(tmp_path):
         check_stereo_config("stereo", mine)
     with pytest.raises(ConfigError, match="stereo backend only"):
         check_stereo_config("mast3r", "stereo_fast")
+
+
+def test_demo_cli_rejects_a_missing_fusion_config_before_simulating(tmp_path):
+    from typer.testing import CliRunner
+
+    from sonar_mast3r.cli.main import build_app
+
+    out = tmp_path / "demo"
+    res = CliRunner().invoke(
+        build_app(), ["demo", "--out", str(out), "--backend", "stereo", "--config", "nope.yaml"]
+    )
+    assert isinstance(res.exception, ConfigError) and "nope.yaml" in str(res.exception)
+    assert not out.exists()

@@ -104,6 +104,17 @@ def test_config_presets_and_validation(tmp_path) -> None:
     (tmp_path / "fusion_base.yaml").write_text("thresholds: {tau_q: 2.5}\n")
     c = load_fusion_config(child)
     assert c.seed == 3 and c.thresholds.tau_q == 2.5
+    # a user's file inherits a packaged preset by name, with or without ".yaml"
+    stereo = load_fusion_config("fusion_stereo")
+    for parent in ("fusion_stereo", "fusion_stereo.yaml"):
+        mine = tmp_path / "mine.yaml"
+        mine.write_text(f"inherit: {parent}\nkeyframes: {{export_conf: 2.0}}\n")
+        m = load_fusion_config(mine)
+        assert m.keyframes.export_conf == 2.0
+        assert m.keyframes.depth_edge_rel == stereo.keyframes.depth_edge_rel is not None
+    mine.write_text("inherit: fusion_stero\n")
+    with pytest.raises(ConfigError, match="not found"):
+        load_fusion_config(mine)
     assert isinstance(small_config(), FusionConfig)
 
 

@@ -122,6 +122,13 @@ def benchmark_turbidity(
     stereo_config: str | None = typer.Option(
         None, help="Stereo backend YAML or preset (stereo, stereo_fast; with --backend stereo)."
     ),
+    config: str | None = typer.Option(
+        None,
+        "--config",
+        help="Fusion YAML or packaged preset (fusion, fusion_realtime_cpu, fusion_stereo); "
+        "default: fusion_stereo with the stereo backend, else fusion. With the stereo backend "
+        "its rectify size is set to the simulated camera's.",
+    ),
     seed: list[int] = typer.Option(
         [0],
         help="Simulator seed; repeat it (--seed 0 --seed 1 --seed 2) for one benchmark per "
@@ -165,6 +172,7 @@ def benchmark_turbidity(
         backend=backend,
         checkpoint=checkpoint,
         stereo_config=stereo_config,
+        fusion_preset=config,
         seed=seed[0],
         presets=tuple(presets.upper()),
         methods=chosen,
@@ -188,6 +196,13 @@ def demo(
     stereo_config: str | None = typer.Option(
         None, help="Stereo backend YAML or preset (stereo, stereo_fast; default: stereo)."
     ),
+    config: str | None = typer.Option(
+        None,
+        "--config",
+        help="Fusion YAML or packaged preset (fusion, fusion_realtime_cpu, fusion_stereo); "
+        "default: fusion_stereo with the stereo backend, else fusion. With the stereo backend "
+        "its rectify size is set to the simulated camera's.",
+    ),
     ntu: float = typer.Option(2.61, help="Turbidity of the simulated water (preset C)."),
     seed: int = typer.Option(0, help="Simulator seed."),
     device: str = typer.Option("auto", help="cpu, cuda or auto."),
@@ -210,6 +225,7 @@ def demo(
             backend=backend,
             checkpoint=checkpoint,
             stereo_config=stereo_config,
+            fusion_preset=config,
             ntu=ntu,
             seed=seed,
             device=device,

@@ -38,6 +38,11 @@ class BenchmarkConfig(BaseModel):
     stereo_config: str | None = Field(
         None, description="stereo backend YAML or preset name (None: the packaged stereo.yaml)"
     )
+    fusion_preset: str | None = Field(
+        None,
+        description="fusion YAML or preset name (None: fusion_stereo for stereo, fusion for "
+        "MASt3R)",
+    )
     seed: int = 0
     presets: tuple[str, ...] = tuple("ABCDEFGH")
     quick: bool = Field(False, description="the demo's scene (3 objects, 3 Hz camera)")
@@ -128,6 +133,7 @@ def run_turbidity_benchmark(cfg: BenchmarkConfig, out: str | Path) -> list[Row]:
     from sonar_mast3r.eval.demo import (
         DemoConfig,
         carve_config,
+        check_fusion_config,
         check_stereo_config,
         default_fusion_preset,
         fusion_config_file,
@@ -152,6 +158,8 @@ def run_turbidity_benchmark(cfg: BenchmarkConfig, out: str | Path) -> list[Row]:
     console = Console()
     out = Path(out)
     check_stereo_config(cfg.backend, cfg.stereo_config)
+    fusion_preset = cfg.fusion_preset or default_fusion_preset(cfg.backend)
+    check_fusion_config(fusion_preset)
     out.mkdir(parents=True, exist_ok=True)
     device = resolve_device(cfg.device)
     if cfg.quick:
@@ -181,9 +189,7 @@ def run_turbidity_benchmark(cfg: BenchmarkConfig, out: str | Path) -> list[Row]:
     grid.save(out / "occupancy.npz")
     prepared = PreparedGroundTruth.from_dataset(first, EvalConfig())
     cam = first.optical.camera
-    fusion_file = fusion_config_file(
-        out, cfg.backend, default_fusion_preset(cfg.backend), cam.width, cam.height
-    )
+    fusion_file = fusion_config_file(out, cfg.backend, fusion_preset, cam.width, cam.height)
     rows: list[Row] = []
     acoustic_res: EvalResult | None = None
     acoustic_first = ""

@@ -41,7 +41,9 @@ class DemoConfig(BaseModel):
     sonar_frames: int = Field(120, gt=0)
     sim_preset: str = "tiny"
     fusion_preset: str | None = Field(
-        None, description="fusion preset (None: fusion_stereo for stereo, fusion for MASt3R)"
+        None,
+        description="fusion YAML or preset name (None: fusion_stereo for stereo, fusion for "
+        "MASt3R)",
     )
     rrd: bool = Field(True, description="record the run for the rerun viewer (recording.rrd)")
     reuse_dataset: bool = Field(
@@ -129,20 +131,32 @@ def default_fusion_preset(backend: str) -> str:
     return "fusion_stereo" if backend == "stereo" else "fusion"
 
 
-def fusion_config_file(out_dir: Path, backend: str, preset: str, width: int, height: int) -> str:
-    """The fusion preset to run, as a YAML file in ``out_dir``: ``preset`` itself, except that
-    the classical backend works at the camera's own resolution (MASt3R needs 512x384; stereo
-    gains nothing from upsampling a smaller image)."""
-    from sonar_mast3r.fusion.config import preset_path
+def check_fusion_config(preset: str | Path) -> None:
+    """Read the fusion config (a YAML path or a packaged preset name) now, so that a missing
+    file or a bad key fails before minutes of simulation (:class:`ConfigError`)."""
+    from sonar_mast3r.fusion.config import load_fusion_config, resolve_fusion_config
 
+    load_fusion_config(resolve_fusion_config(preset))
+
+
+def fusion_config_file(
+    out_dir: Path, backend: str, preset: str | Path, width: int, height: int
+) -> str:
+    """The fusion config to run (``preset``: a YAML path or a packaged preset name), as a YAML
+    file in ``out_dir``: ``preset`` itself, except that the classical backend works at the
+    camera's own resolution (MASt3R needs 512x384; stereo gains nothing from upsampling a
+    smaller image), so the file written inherits ``preset`` and sets ``rectify`` to it."""
+    from sonar_mast3r.fusion.config import resolve_fusion_config
+
+    source = resolve_fusion_config(preset)
     if backend != "stereo":
-        return preset
+        return str(preset)
     import yaml
 
     from sonar_mast3r.io.atomic import write_text
 
     path = Path(out_dir) / "fusion_demo.yaml"
-    body = {"inherit": str(preset_path(preset)), "rectify": {"width": width, "height": height}}
+    body = {"inherit": str(source), "rectify": {"width": width, "height": height}}
     write_text(path, yaml.safe_dump(body, sort_keys=False))
     return str(path)
 
@@ -197,6 +211,7 @@ def run_demo(cfg: DemoConfig, out: str | Path) -> dict:
     out = Path(out)
     backend, ckpt = resolve_backend(cfg.backend, cfg.checkpoint)
     check_stereo_config(backend, cfg.stereo_config)
+    check_fusion_config(cfg.fusion_preset or default_fusion_preset(backend))
     out.mkdir(parents=True, exist_ok=True)
     device = resolve_device(cfg.device)
     times: dict[str, float] = {}

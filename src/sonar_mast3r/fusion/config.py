@@ -270,6 +270,10 @@ def _read_yaml(path: Path, depth: int = 0) -> dict:
         p = Path(parent)
         if not p.is_absolute():
             p = path.parent / p
+        # a user's file may inherit a packaged preset by name: "fusion_stereo(.yaml)"
+        packaged = preset_path(Path(str(parent)).stem)
+        if not p.is_file() and Path(str(parent)).parent == Path(".") and packaged.is_file():
+            p = packaged
         data = _merge(_read_yaml(p, depth + 1), data)
     return data
 
@@ -277,6 +281,23 @@ def _read_yaml(path: Path, depth: int = 0) -> dict:
 def preset_path(name: str) -> Path:
     """Path of a packaged preset (``"fusion"``, ``"fusion_realtime_cpu"``, ...)."""
     return Path(__file__).resolve().parents[1] / "configs" / f"{name}.yaml"
+
+
+def resolve_fusion_config(name_or_path: str | Path) -> Path:
+    """The file of a fusion config given as a path or as a packaged preset name.
+
+    Raises:
+        ConfigError: neither a file nor a packaged preset.
+    """
+    p = Path(name_or_path)
+    if p.is_file():
+        return p.resolve()
+    if preset_path(str(name_or_path)).is_file():
+        return preset_path(str(name_or_path))
+    raise ConfigError(
+        f"fusion config {str(name_or_path)!r}: no such file and no packaged preset "
+        "(fusion, fusion_realtime_cpu, fusion_stereo)"
+    )
 
 
 def load_fusion_config(path: str | Path | None = None, **overrides: Any) -> FusionConfig:
