@@ -10,6 +10,11 @@ from sonar_mast3r.errors import ConfigError
 
 # the benchmark's methods (sonar_mast3r.eval.benchmark.METHODS; not imported here, to keep
 # the CLI's start light)
+_FUSION_CONFIG_HELP = (
+    "Fusion YAML or packaged preset (fusion, fusion_realtime_cpu, fusion_stereo); default: "
+    "fusion_stereo with the stereo backend, else fusion. With the stereo backend its rectify "
+    "size is set to the simulated camera's."
+)
 _METHODS = "sonar-mast3r,acoustic-only,optical-only"
 
 
@@ -122,13 +127,7 @@ def benchmark_turbidity(
     stereo_config: str | None = typer.Option(
         None, help="Stereo backend YAML or preset (stereo, stereo_fast; with --backend stereo)."
     ),
-    config: str | None = typer.Option(
-        None,
-        "--config",
-        help="Fusion YAML or packaged preset (fusion, fusion_realtime_cpu, fusion_stereo); "
-        "default: fusion_stereo with the stereo backend, else fusion. With the stereo backend "
-        "its rectify size is set to the simulated camera's.",
-    ),
+    config: str | None = typer.Option(None, "--config", help=_FUSION_CONFIG_HELP),
     seed: list[int] = typer.Option(
         [0],
         help="Simulator seed; repeat it (--seed 0 --seed 1 --seed 2) for one benchmark per "
@@ -196,13 +195,7 @@ def demo(
     stereo_config: str | None = typer.Option(
         None, help="Stereo backend YAML or preset (stereo, stereo_fast; default: stereo)."
     ),
-    config: str | None = typer.Option(
-        None,
-        "--config",
-        help="Fusion YAML or packaged preset (fusion, fusion_realtime_cpu, fusion_stereo); "
-        "default: fusion_stereo with the stereo backend, else fusion. With the stereo backend "
-        "its rectify size is set to the simulated camera's.",
-    ),
+    config: str | None = typer.Option(None, "--config", help=_FUSION_CONFIG_HELP),
     ntu: float = typer.Option(2.61, help="Turbidity of the simulated water (preset C)."),
     seed: int = typer.Option(0, help="Simulator seed."),
     device: str = typer.Option("auto", help="cpu, cuda or auto."),
