@@ -8,13 +8,13 @@ import typer
 
 from sonar_mast3r.errors import ConfigError
 
-# the benchmark's methods (sonar_mast3r.eval.benchmark.METHODS; not imported here, to keep
-# the CLI's start light)
 _FUSION_CONFIG_HELP = (
     "Fusion YAML or packaged preset (fusion, fusion_realtime_cpu, fusion_stereo); default: "
     "fusion_stereo with the stereo backend, else fusion. With the stereo backend its rectify "
     "size is set to the simulated camera's."
 )
+# the benchmark's methods (sonar_mast3r.eval.benchmark.METHODS; not imported here, to keep
+# the CLI's start light)
 _METHODS = "sonar-mast3r,acoustic-only,optical-only"
 
 

@@ -134,9 +134,9 @@ def default_fusion_preset(backend: str) -> str:
 def check_fusion_config(preset: str | Path) -> None:
     """Read the fusion config (a YAML path or a packaged preset name) now, so that a missing
     file or a bad key fails before minutes of simulation (:class:`ConfigError`)."""
-    from sonar_mast3r.fusion.config import load_fusion_config, resolve_fusion_config
+    from sonar_mast3r.fusion.config import load_fusion_config
 
-    load_fusion_config(resolve_fusion_config(preset))
+    load_fusion_config(preset)
 
 
 def fusion_config_file(

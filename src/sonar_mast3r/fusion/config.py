@@ -306,12 +306,7 @@ def load_fusion_config(path: str | Path | None = None, **overrides: Any) -> Fusi
     A value that is not a file path but a preset name (``fusion_realtime_cpu``) is looked up in
     ``sonar_mast3r/configs``. Unknown keys and out-of-range values raise :class:`ConfigError`.
     """
-    if path is None:
-        p = preset_path("fusion")
-    else:
-        p = Path(path)
-        if not p.exists() and preset_path(str(path)).is_file():
-            p = preset_path(str(path))
+    p = preset_path("fusion") if path is None else resolve_fusion_config(path)
     data = _merge(_read_yaml(p), overrides)
     try:
         return FusionConfig.model_validate(data)
