@@ -4,7 +4,8 @@ The schema of ``metrics.json`` is documented in ``docs/evaluation.md`` (``SCHEMA
 version tag). Everything is computed in the world frame, in metres. A method without metric
 scale (the optical-only baseline) is evaluated after a similarity alignment to the ground
 truth (``alignment="sim3"``): Umeyama on keyframe camera positions, refined by trimmed
-similarity ICP of the points to the GT surface.
+rigid ICP of the points to the GT surface (the scale stays the trajectory's; similarity ICP
+only where there is no trajectory, or with ``EvalConfig.icp_scale``).
 """
 
 from __future__ import annotations
@@ -67,9 +68,14 @@ class EvalConfig(BaseModel):
     )
     max_points: int = Field(400_000, description="reconstruction subsample for distances")
     objects: ObjectSizeConfig = Field(default_factory=ObjectSizeConfig)
-    icp_iters: int = Field(20, description="similarity ICP iterations (alignment='sim3')")
+    icp_iters: int = Field(20, description="ICP iterations (alignment='sim3')")
     icp_points: int = Field(20_000, description="points subsampled for the similarity ICP")
     icp_trim: float = Field(0.8, description="fraction of nearest pairs kept per ICP step")
+    icp_scale: bool = Field(
+        False,
+        description="let the ICP refine the scale too; off: the keyframe trajectory's Umeyama "
+        "fit sets it and the ICP is rigid (a one-sided trimmed ICP shrinks broken maps)",
+    )
     seed: int = 0
 
 
@@ -136,20 +142,31 @@ def similarity_icp(
     init: np.ndarray,
     iters: int = 30,
     trim: float = 0.8,
+    with_scale: bool = True,
 ) -> np.ndarray:
     """Refine a 4x4 similarity ``init`` so that ``init @ points`` lies on the GT samples.
 
     Each step pairs every point with its nearest GT sample, keeps the ``trim`` closest pairs
-    and re-solves Umeyama with scale. Returns the refined 4x4 (sR | t).
+    and re-solves Umeyama, with scale or (``with_scale=False``) keeping ``init``'s scale.
+    Returns the refined 4x4 (sR | t).
+
+    The objective is one-sided (points to GT), so with the scale free a map that is partly
+    wrong can lower it by shrinking towards the GT surface; keep the scale fixed wherever
+    it is known from elsewhere (the keyframe trajectory).
     """
     S = init.copy()
+    s0 = float(np.cbrt(np.linalg.det(S[:3, :3])))
     for _ in range(iters):
         p = points @ S[:3, :3].T + S[:3, 3]
         d, j = tree.query(p, k=1, workers=-1)
         keep = d <= np.quantile(d, trim)
         if keep.sum() < 10:
             break
-        s, R, t = umeyama(points[keep], samples[j[keep]], with_scale=True)
+        if with_scale:
+            s, R, t = umeyama(points[keep], samples[j[keep]], with_scale=True)
+        else:
+            _, R, t = umeyama(s0 * points[keep], samples[j[keep]], with_scale=False)
+            s = s0
         S_new = np.eye(4)
         S_new[:3, :3], S_new[:3, 3] = s * R, t
         if np.abs(S_new - S).max() < 1e-5:
@@ -293,7 +310,8 @@ def evaluate_points(
             pts = pts[keep]
             cols = None if cols is None else cols[keep]
         if alignment == "sim3":
-            if traj_T_est is not None and len(traj_T_est) >= 3:
+            from_trajectory = traj_T_est is not None and len(traj_T_est) >= 3
+            if from_trajectory:
                 s, R, t = umeyama(traj_T_est[:, :3, 3], traj_T_ref[:, :3, 3], with_scale=True)
                 S[:3, :3], S[:3, 3] = s * R, t
             else:  # no usable trajectory: start from matching centroids and spreads
@@ -303,10 +321,19 @@ def evaluate_points(
             sub = pts
             if len(pts) > cfg.icp_points:
                 sub = pts[rng.choice(len(pts), cfg.icp_points, replace=False)]
-            S = similarity_icp(sub, prepared.tree, prepared.samples, S, cfg.icp_iters, cfg.icp_trim)
+            # the scale from the trajectory unless there is none to take it from
+            icp_scale = cfg.icp_scale or not from_trajectory
+            S = similarity_icp(
+                sub, prepared.tree, prepared.samples, S, cfg.icp_iters, cfg.icp_trim, icp_scale
+            )
             pts = pts @ S[:3, :3].T + S[:3, 3]
             scale = float(np.cbrt(np.linalg.det(S[:3, :3])))
-            res.alignment = {"kind": "sim3", "scale": scale, "matrix": S.tolist()}
+            res.alignment = {
+                "kind": "sim3",
+                "scale": scale,
+                "scale_from": "icp" if icp_scale else "trajectory",
+                "matrix": S.tolist(),
+            }
         res.points_eval, res.colors_eval = pts, cols
         res.scene = surface_metrics(pts, prepared.samples, cfg.thresholds, gt_tree=prepared.tree)
         res.objects_surface = surface_metrics(

@@ -238,9 +238,13 @@ def summary_markdown(res: EvalResult) -> str:
     if not res.produced:
         out.append("**No reconstruction was produced.**\n")
     if res.alignment.get("kind") == "sim3":
+        source = {"trajectory": "from the keyframe trajectory", "icp": "fitted by ICP"}.get(
+            res.alignment.get("scale_from", ""), ""
+        )
         out.append(
             f"Scored after a similarity alignment to the ground truth (scale "
-            f"{res.alignment['scale']:.4f}): the method has no metric scale of its own.\n"
+            f"{res.alignment['scale']:.4f}{', ' + source if source else ''}): the method has no "
+            "metric scale of its own.\n"
         )
     if res.scene is not None:
         out.append(
