@@ -92,31 +92,47 @@ def test_similarity_alignment_recovers_unscaled_run(tmp_path, toy_gt, toy_mesh, 
     Te[:, :3, 3] += np.random.default_rng(0).normal(0, 0.003, (len(Te), 3))
     _write_run(tmp_path / "run", pts, Te, t, metric=False)
     res = evaluate_run(load_run(tmp_path / "run"), ds, prepared=prepared)
-    assert res.alignment["kind"] == "sim3" and res.alignment["scale_from"] == "trajectory"
+    assert res.alignment["kind"] == "sim3" and res.alignment["icp"] == "symmetric"
     assert res.alignment["scale"] == pytest.approx(3.0, rel=0.01)
     assert res.scene.fscore["1cm"] > 0.95
     assert res.mean_size_error_pct < 3
     assert res.trajectory.ate_rmse < 0.02
 
 
-def test_alignment_keeps_the_trajectory_scale(tmp_path, toy_gt, toy_mesh, prepared):
-    """A map with a misregistered second layer (40 % of the points, 12 cm up, 20 % larger)
-    and an exact trajectory: a one-sided similarity ICP shrinks the map onto the GT surface,
-    the default keeps the trajectory's scale and only moves it rigidly."""
-    ds = _dataset(toy_gt, tmp_path)
+@pytest.fixture(scope="module")
+def layered_run(tmp_path_factory, toy_mesh):
+    """An unscaled map with a misregistered second layer (40 % of the points again, 12 cm up
+    and 20 % larger) and an exact trajectory."""
+    d = tmp_path_factory.mktemp("layered") / "run"
     t, T = _camera_path()
     pts = noisy_samples(toy_mesh, 60_000, 0.0005)
     rng = np.random.default_rng(2)
     layer = pts[rng.random(len(pts)) < 0.4] * 1.2 + [0.0, 0.0, 0.12]
-    _write_run(tmp_path / "run", np.concatenate([pts, layer]), T, t, metric=False)
-    run = load_run(tmp_path / "run")
-    res = evaluate_run(run, ds, prepared=prepared)
-    assert res.alignment["scale_from"] == "trajectory"
-    assert res.alignment["scale"] == pytest.approx(1.0, abs=1e-6)
-    free = PreparedGroundTruth(toy_gt, CFG.model_copy(update={"icp_scale": True}))
-    res_free = evaluate_run(run, ds, prepared=free)
-    assert res_free.alignment["scale_from"] == "icp"
-    assert res_free.alignment["scale"] < 0.95
+    _write_run(d, np.concatenate([pts, layer]), T, t, metric=False)
+    return load_run(d)
+
+
+@pytest.mark.parametrize(
+    ("icp", "lo", "hi"),
+    [("one-sided", 0.0, 0.95), ("symmetric", 0.95, 1.0), ("rigid", 1.0 - 1e-6, 1.0 + 1e-6)],
+)
+def test_icp_modes_on_a_partly_wrong_map(tmp_path, toy_gt, layered_run, icp, lo, hi):
+    """The one-sided ICP shrinks the map onto the GT surface (scale < 0.95), the symmetric
+    one much less, the rigid one keeps the trajectory's scale."""
+    ds = _dataset(toy_gt, tmp_path)
+    prepared = PreparedGroundTruth(toy_gt, CFG.model_copy(update={"icp": icp}))
+    res = evaluate_run(layered_run, ds, prepared=prepared)
+    assert res.alignment["icp"] == icp
+    assert lo <= res.alignment["scale"] <= hi
+
+
+def test_symmetric_icp_has_the_lowest_chamfer(tmp_path, toy_gt, layered_run):
+    ds = _dataset(toy_gt, tmp_path)
+    chamfer = {}
+    for icp in ("symmetric", "one-sided", "rigid"):
+        prepared = PreparedGroundTruth(toy_gt, CFG.model_copy(update={"icp": icp}))
+        chamfer[icp] = evaluate_run(layered_run, ds, prepared=prepared).scene.chamfer_l1
+    assert chamfer["symmetric"] < min(chamfer["one-sided"], chamfer["rigid"])
 
 
 def test_no_reconstruction_and_grid_only(tmp_path, toy_gt, prepared):

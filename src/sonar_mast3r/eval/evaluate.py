@@ -3,9 +3,8 @@
 The schema of ``metrics.json`` is documented in ``docs/evaluation.md`` (``SCHEMA`` below is its
 version tag). Everything is computed in the world frame, in metres. A method without metric
 scale (the optical-only baseline) is evaluated after a similarity alignment to the ground
-truth (``alignment="sim3"``): Umeyama on keyframe camera positions, refined by trimmed
-rigid ICP of the points to the GT surface (the scale stays the trajectory's; similarity ICP
-only where there is no trajectory, or with ``EvalConfig.icp_scale``).
+truth (``alignment="sim3"``): Umeyama on keyframe camera positions, refined by a trimmed
+symmetric similarity ICP between the points and the GT surface (``similarity_icp``).
 """
 
 from __future__ import annotations
@@ -54,6 +53,9 @@ WORKSPACE_LO = (-0.45, -0.7, -0.05)
 WORKSPACE_HI = (0.85, 0.7, 0.6)
 
 
+IcpMode = Literal["symmetric", "one-sided", "rigid"]
+
+
 class EvalConfig(BaseModel):
     """How a reconstruction is scored (spec-simulator §7.3)."""
 
@@ -71,10 +73,14 @@ class EvalConfig(BaseModel):
     icp_iters: int = Field(20, description="ICP iterations (alignment='sim3')")
     icp_points: int = Field(20_000, description="points subsampled for the similarity ICP")
     icp_trim: float = Field(0.8, description="fraction of nearest pairs kept per ICP step")
-    icp_scale: bool = Field(
-        False,
-        description="let the ICP refine the scale too; off: the keyframe trajectory's Umeyama "
-        "fit sets it and the ICP is rigid (a one-sided trimmed ICP shrinks broken maps)",
+    icp: IcpMode = Field(
+        "symmetric",
+        description="how the ICP refines the alignment (see similarity_icp): 'symmetric' "
+        "(trimmed Chamfer, scale free), 'one-sided' (points to GT only: shrinks broken maps), "
+        "'rigid' (the keyframe trajectory's scale kept)",
+    )
+    icp_gt_points: int = Field(
+        100_000, description="GT samples subsampled for the symmetric ICP's GT side"
     )
     seed: int = 0
 
@@ -142,31 +148,49 @@ def similarity_icp(
     init: np.ndarray,
     iters: int = 30,
     trim: float = 0.8,
-    with_scale: bool = True,
+    mode: IcpMode = "symmetric",
+    seed: int = 0,
 ) -> np.ndarray:
-    """Refine a 4x4 similarity ``init`` so that ``init @ points`` lies on the GT samples.
+    """Refine a 4x4 similarity ``init`` so that ``init @ points`` (N, 3) lies on the GT
+    ``samples`` (M, 3) (``tree`` is their k-d tree). Returns the refined 4x4 (sR | t).
 
     Each step pairs every point with its nearest GT sample, keeps the ``trim`` closest pairs
-    and re-solves Umeyama, with scale or (``with_scale=False``) keeping ``init``'s scale.
-    Returns the refined 4x4 (sR | t).
+    (distance at most ``d_trim``) and re-solves Umeyama on them, by ``mode``:
 
-    The objective is one-sided (points to GT), so with the scale free a map that is partly
-    wrong can lower it by shrinking towards the GT surface; keep the scale fixed wherever
-    it is known from elsewhere (the keyframe trajectory).
+    * ``"one-sided"``: those pairs alone, scale free. The objective only counts the points'
+      distance to the GT, so a map with misplaced parts can lower it by shrinking onto the GT
+      surface (the rule of earlier releases);
+    * ``"symmetric"`` (default): also every GT sample within ``d_trim`` of the map (the part
+      of the truth the map covers) paired with its nearest point, as many pairs as the first
+      side: a trimmed Chamfer distance, which a shrinking map raises again as it uncovers
+      truth;
+    * ``"rigid"``: the one-sided pairs with ``init``'s scale kept.
     """
+    if mode not in ("symmetric", "one-sided", "rigid"):
+        raise ValueError(f"unknown ICP mode {mode!r}")
+    rng = np.random.default_rng(seed)
     S = init.copy()
     s0 = float(np.cbrt(np.linalg.det(S[:3, :3])))
     for _ in range(iters):
         p = points @ S[:3, :3].T + S[:3, 3]
         d, j = tree.query(p, k=1, workers=-1)
-        keep = d <= np.quantile(d, trim)
+        d_trim = np.quantile(d, trim)
+        keep = d <= d_trim
         if keep.sum() < 10:
             break
-        if with_scale:
-            s, R, t = umeyama(points[keep], samples[j[keep]], with_scale=True)
-        else:
-            _, R, t = umeyama(s0 * points[keep], samples[j[keep]], with_scale=False)
+        src, dst = points[keep], samples[j[keep]]
+        if mode == "symmetric":
+            d_gt, i_gt = cKDTree(p).query(samples, k=1, workers=-1)
+            covered = np.flatnonzero(d_gt <= d_trim)
+            if len(covered) > len(src):
+                covered = rng.choice(covered, len(src), replace=False)
+            src = np.concatenate([src, points[i_gt[covered]]])
+            dst = np.concatenate([dst, samples[covered]])
+        if mode == "rigid":
+            _, R, t = umeyama(s0 * src, dst, with_scale=False)
             s = s0
+        else:
+            s, R, t = umeyama(src, dst, with_scale=True)
         S_new = np.eye(4)
         S_new[:3, :3], S_new[:3, 3] = s * R, t
         if np.abs(S_new - S).max() < 1e-5:
@@ -321,17 +345,20 @@ def evaluate_points(
             sub = pts
             if len(pts) > cfg.icp_points:
                 sub = pts[rng.choice(len(pts), cfg.icp_points, replace=False)]
-            # the scale from the trajectory unless there is none to take it from
-            icp_scale = cfg.icp_scale or not from_trajectory
-            S = similarity_icp(
-                sub, prepared.tree, prepared.samples, S, cfg.icp_iters, cfg.icp_trim, icp_scale
-            )
+            mode = cfg.icp
+            if mode == "rigid" and not from_trajectory:
+                mode = "symmetric"  # no trajectory to take the scale from
+            gt = prepared.samples
+            if mode == "symmetric" and len(gt) > cfg.icp_gt_points:
+                gt = gt[rng.choice(len(gt), cfg.icp_gt_points, replace=False)]
+            tree = prepared.tree if gt is prepared.samples else cKDTree(gt)
+            S = similarity_icp(sub, tree, gt, S, cfg.icp_iters, cfg.icp_trim, mode, cfg.seed)
             pts = pts @ S[:3, :3].T + S[:3, 3]
             scale = float(np.cbrt(np.linalg.det(S[:3, :3])))
             res.alignment = {
                 "kind": "sim3",
                 "scale": scale,
-                "scale_from": "icp" if icp_scale else "trajectory",
+                "icp": mode,
                 "matrix": S.tolist(),
             }
         res.points_eval, res.colors_eval = pts, cols

@@ -238,12 +238,14 @@ def summary_markdown(res: EvalResult) -> str:
     if not res.produced:
         out.append("**No reconstruction was produced.**\n")
     if res.alignment.get("kind") == "sim3":
-        source = {"trajectory": "from the keyframe trajectory", "icp": "fitted by ICP"}.get(
-            res.alignment.get("scale_from", ""), ""
-        )
+        how = {
+            "symmetric": "ICP on the trimmed Chamfer distance",
+            "one-sided": "ICP of the points to the ground truth",
+            "rigid": "the keyframe trajectory's scale, rigid ICP",
+        }.get(res.alignment.get("icp", ""), "")
         out.append(
             f"Scored after a similarity alignment to the ground truth (scale "
-            f"{res.alignment['scale']:.4f}{', ' + source if source else ''}): the method has no "
+            f"{res.alignment['scale']:.4f}{'; ' + how if how else ''}): the method has no "
             "metric scale of its own.\n"
         )
     if res.scene is not None:
