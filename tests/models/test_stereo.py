@@ -15,7 +15,9 @@ from sonar_mast3r.models.stereo import (
     StereoConfig,
     StereoModel,
     dense_descriptors,
+    haze_weight,
     load_stereo_config,
+    local_contrast,
     triangulate_midpoint,
 )
 
@@ -356,3 +358,66 @@ def test_narrow_images_are_upsampled_for_the_flow(pair):
         conf = p.C_i[0].numpy() > 2.0
         assert conf.mean() > 0.8
         assert np.median(_rel_depth_error(p.X_ii[0], d)[conf]) < 0.01
+
+
+def _hazy(img: np.ndarray, contrast: float, noise: float, seed: int) -> np.ndarray:
+    """What murky water does to the image, roughly: a bright, smooth lamp glow (the
+    backscatter veil) over a faint copy of the scene's texture, plus sensor noise."""
+    rng = np.random.default_rng(seed)
+    u = np.linspace(0, 1, W)[None, :]
+    v = np.linspace(0, 1, H)[:, None]
+    glow = 150 + 70 * np.exp(-((u - 0.5) ** 2 + (v - 0.6) ** 2) / 0.08)
+    x = glow + contrast * (img[..., 0].astype(np.float64) - 128)
+    x += noise * 255 * rng.standard_normal(x.shape)
+    return np.repeat(np.clip(x, 0, 255).astype(np.uint8)[..., None], 3, -1)
+
+
+def test_local_contrast_removes_the_veil():
+    img_i = make_pair()[0]
+    hazy = _hazy(img_i, 0.03, 0.002, 1)[..., 0].astype(np.float32) / 255
+    clear = img_i[..., 0].astype(np.float32) / 255
+    assert haze_weight(hazy, 8.0, (0.006, 0.012)) == 1.0
+    assert haze_weight(clear, 8.0, (0.006, 0.012)) == 0.0
+    out = local_contrast(hazy, 16.0)
+    assert out.shape == hazy.shape and out.dtype == np.float32
+    assert out.min() >= 0.0 and out.max() <= 1.0
+    # a linear veil gradient with noise and no texture comes out flat mid-gray (inside the
+    # border, where the window's reflection bends the ramp)
+    rng = np.random.default_rng(3)
+    ramp = np.tile((0.4 + 0.5 * np.linspace(0, 1, W)).astype(np.float32), (H, 1))
+    ramp += rng.normal(0, 0.002, ramp.shape).astype(np.float32)
+    flat = local_contrast(ramp, 16.0)[64:-64, 64:-64]
+    blocks = flat[: flat.shape[0] // 32 * 32, : flat.shape[1] // 32 * 32]
+    blocks = blocks.reshape(flat.shape[0] // 32, 32, flat.shape[1] // 32, 32).mean((1, 3))
+    assert np.abs(blocks - 0.5).max() < 0.02
+
+    def local_std(x):
+        mu = cv2.GaussianBlur(x, (0, 0), 8)
+        return np.median(np.sqrt(np.maximum(cv2.GaussianBlur((x - mu) ** 2, (0, 0), 8), 0)))
+
+    assert local_std(out) > max(0.08, 10 * local_std(hazy))
+
+
+def test_haze_normalisation_on_a_hazy_pair(pair):
+    """Faint texture under a glow: the locally normalised flow images give at least as many
+    confident pixels, and those are more accurate; clear images are left as they were."""
+    img_i, img_j, depth_i, _, T_ij = pair
+    base = StereoModel(load_stereo_config())
+    haze = StereoModel(load_stereo_config().model_copy(update={"haze_sigma": 8.0}))
+    a, b = _hazy(img_i, 0.05, 0.004, 1), _hazy(img_j, 0.05, 0.004, 2)
+    res = {}
+    for name, m in (("base", base), ("haze", haze)):
+        p = _predict(m, a, b, T_ij)
+        conf = p.C_i[0].numpy() > 2.0
+        res[name] = (conf.mean(), np.median(_rel_depth_error(p.X_ii[0], depth_i)[conf]))
+    assert res["haze"][0] >= res["base"][0] > 0.01
+    assert res["haze"][1] < 0.8 * res["base"][1]
+    clear_base = _predict(base, img_i, img_j, T_ij)
+    clear_haze = _predict(haze, img_i, img_j, T_ij)
+    assert torch.equal(clear_base.X_ii, clear_haze.X_ii)
+
+
+def test_haze_config_is_checked(tmp_path):
+    with pytest.raises(ValueError, match="haze_texture"):
+        StereoConfig(haze_texture=(0.02, 0.01))
+    assert load_stereo_config("stereo_turbid").haze_sigma == 8.0

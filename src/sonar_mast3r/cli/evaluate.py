@@ -125,7 +125,9 @@ def benchmark_turbidity(
     backend: str = typer.Option("stereo", help="Pointmap backend: stereo or mast3r."),
     checkpoint: Path | None = typer.Option(None, help="MASt3R weights (with --backend mast3r)."),
     stereo_config: str | None = typer.Option(
-        None, help="Stereo backend YAML or preset (stereo, stereo_fast; with --backend stereo)."
+        None,
+        help="Stereo backend YAML or preset (stereo, stereo_fast, stereo_turbid; "
+        "with --backend stereo).",
     ),
     config: str | None = typer.Option(None, "--config", help=_FUSION_CONFIG_HELP),
     seed: list[int] = typer.Option(
@@ -193,7 +195,8 @@ def demo(
         None, help="MASt3R weights (default: $SONAR_MAST3R_CHECKPOINT when set)."
     ),
     stereo_config: str | None = typer.Option(
-        None, help="Stereo backend YAML or preset (stereo, stereo_fast; default: stereo)."
+        None,
+        help="Stereo backend YAML or preset (stereo, stereo_fast, stereo_turbid; default: stereo).",
     ),
     config: str | None = typer.Option(None, "--config", help=_FUSION_CONFIG_HELP),
     ntu: float = typer.Option(2.61, help="Turbidity of the simulated water (preset C)."),

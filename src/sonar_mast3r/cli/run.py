@@ -201,7 +201,7 @@ def run(
     stereo_config: str | None = typer.Option(
         None,
         "--stereo-config",
-        help="Stereo backend YAML (or a packaged preset name: stereo, stereo_fast); "
+        help="Stereo backend YAML (or a packaged preset name: stereo, stereo_fast, stereo_turbid); "
         "default: the packaged stereo.yaml.",
     ),
     acoustic: Path | None = typer.Option(

@@ -9,6 +9,8 @@ flow_finest_scale: null    # DIS finest pyramid level (0: full flow resolution; 
 flow_smoothness: 5.0       # DIS variational refinement alpha (null: the preset's, 20); lower = sharper edges
 flow_prior_depth: 0.6      # [m] plane whose homography pre-warps image j before flow (null: rotation only)
 flow_normalize: true       # stretch 1-99 percentile to 0..255 before flow
+haze_sigma: null           # [px] local contrast normalisation window for hazy images (null: off; stereo_turbid: 8)
+haze_texture: [0.006, 0.012]  # median local deviation: full normalisation at or below, none at or above
 desc_scales:               # descriptor scales [Gaussian sigma px, tap spacing px]; d = 8 per scale
   - [1.0, 1]
   - [2.0, 2]

@@ -38,7 +38,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F  # noqa: N812
 import yaml
-from pydantic import BaseModel, ConfigDict, Field, ValidationError
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
 
 from sonar_mast3r.errors import ConfigError
 from sonar_mast3r.models.base import EncodedImage, PairPrediction, PointmapModel
@@ -85,6 +85,22 @@ class StereoConfig(BaseModel):
     that guidance."""
     flow_normalize: bool = True
     """Stretch each image's 1-99 percentile range to 0..255 before flow (helps faint texture)."""
+    haze_sigma: float | None = Field(None, gt=0.0)
+    """Local contrast normalisation of hazy flow images: Gaussian window sigma [full-res px]
+    (``None``: off). Each pixel minus its local mean, over its local deviation, removes the
+    backscatter veil's gradient and brings faint texture to full range (docs/stereo.md)."""
+    haze_texture: tuple[float, float] = (0.006, 0.012)
+    """Median local deviation of the gray image (0..1, same window) at and below which an
+    image gets the full local normalisation, and at and above which it gets none (the
+    percentile stretch); linear blend between. Clear tank water reads 0.01-0.04, C-F 0.003."""
+
+    @field_validator("haze_texture")
+    @classmethod
+    def _rising(cls, v: tuple[float, float]) -> tuple[float, float]:
+        if not 0.0 <= v[0] < v[1]:
+            raise ValueError(f"haze_texture needs 0 <= full < none, got {v}")
+        return v
+
     desc_scales: tuple[tuple[float, int], ...] = ((1.0, 1), (2.0, 2), (4.0, 4))
     """Descriptor scales as (Gaussian sigma [px], sampling dilation [px]); 8 dims per scale."""
     flow_sigma: float = Field(0.3, gt=0.0)
@@ -281,6 +297,37 @@ def texture_strength(gray: np.ndarray, window: float = 2.0) -> np.ndarray:
     c = cv2.GaussianBlur(gy * gy, (0, 0), window, borderType=border)
     lam = 0.5 * (a + c - np.sqrt((a - c) ** 2 + 4 * b * b))
     return np.sqrt(np.maximum(lam, 0))
+
+
+# Variance floor of the local normalisation: (2 gray levels of 255)^2, so that 8-bit
+# quantisation and JPEG noise in flat regions are not stretched to full range.
+_LCN_VAR_FLOOR = (2.0 / 255.0) ** 2
+
+
+def _local_moments(gray: np.ndarray, sigma: float) -> tuple[np.ndarray, np.ndarray]:
+    """Gaussian-windowed local mean and standard deviation of an (H, W) float32 image."""
+    mu = cv2.GaussianBlur(gray, (0, 0), sigma)
+    var = cv2.GaussianBlur((gray - mu) ** 2, (0, 0), sigma)
+    return mu, np.sqrt(np.maximum(var, 0.0))
+
+
+def local_contrast(gray: np.ndarray, sigma: float) -> np.ndarray:
+    """Local contrast normalisation of an (H, W) float32 image: ``(g - mean) / std`` over a
+    Gaussian window of ``sigma`` px (std floored at 2 gray levels), mapped so that +-3 std
+    spans 0..1 and clipped. Flat regions stay mid-gray; the haze's gradient is removed."""
+    mu, sd = _local_moments(gray, sigma)
+    z = (gray - mu) / np.sqrt(sd * sd + _LCN_VAR_FLOOR)
+    return np.clip(z / 6.0 + 0.5, 0.0, 1.0)
+
+
+def haze_weight(gray: np.ndarray, sigma: float, texture: tuple[float, float]) -> float:
+    """How much local normalisation an (H, W) gray image in 0..1 gets (0..1): 1 when the
+    median local deviation (window ``sigma`` px) is at most ``texture[0]``, 0 from
+    ``texture[1]`` on, linear between. A per-image scalar, so consecutive frames, whose
+    haze differs little, are normalised alike."""
+    lo, hi = texture
+    m = float(np.median(_local_moments(gray, sigma)[1]))
+    return float(np.clip((hi - m) / (hi - lo), 0.0, 1.0))
 
 
 def texture_weight(gray: np.ndarray, cfg: StereoConfig, scale: float = 1.0) -> np.ndarray:
@@ -696,6 +743,11 @@ class StereoModel(PointmapModel):
             if cfg.flow_normalize:
                 lo, hi = np.percentile(small, (1, 99))
                 f = (small - lo) / max(hi - lo, 1e-3)
+            if cfg.haze_sigma is not None:
+                a = haze_weight(g, cfg.haze_sigma, cfg.haze_texture)
+                if a > 0:
+                    lcn = local_contrast(small, cfg.haze_sigma * w / W)
+                    f = a * lcn + (1 - a) * np.clip(f, 0.0, 1.0)
             flow_images.append(np.clip(f * 255.0 + 0.5, 0, 255).astype(np.uint8))
             dense_descriptors(g, cfg.desc_scales, out=D[k])
             wt = texture_weight(small, cfg, w / W)
