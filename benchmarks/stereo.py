@@ -21,7 +21,8 @@ those pixels the backend is confident about (C > 2), the error on the confident 
 the mean C and Q.
 
     python benchmarks/stereo.py --threads 2
-    python benchmarks/stereo.py --sim /tmp/stereo_sim --frames 120 --threads 2
+    python benchmarks/stereo.py --threads 2 --hazy --haze-sigma 8   # the stereo_turbid cost
+    python benchmarks/stereo.py --sim /tmp/stereo_sim --frames 120 --threads 2 [--haze-sigma 8]
 """
 
 from __future__ import annotations
@@ -63,6 +64,17 @@ def synthetic_pair(seed: int = 0) -> tuple[np.ndarray, np.ndarray, np.ndarray, n
     return to3(img_i), to3(img_j), T_ij, K
 
 
+def hazy(img: np.ndarray, seed: int) -> np.ndarray:
+    """A murky-water version of ``img``: a bright lamp glow over 4 % of the texture's
+    contrast, plus sensor noise of 1 gray level (the regime of presets D-F)."""
+    rng = np.random.default_rng(seed)
+    u = np.linspace(0, 1, W)[None, :]
+    v = np.linspace(0, 1, H)[:, None]
+    glow = 150 + 70 * np.exp(-((u - 0.5) ** 2 + (v - 0.6) ** 2) / 0.08)
+    x = glow + 0.04 * (img[..., 0].astype(np.float64) - 128) + rng.standard_normal((H, W))
+    return np.repeat(np.clip(x, 0, 255).astype(np.uint8)[..., None], 3, -1)
+
+
 def to_tensor(img: np.ndarray) -> torch.Tensor:
     return torch.from_numpy(np.ascontiguousarray(img)).permute(2, 0, 1)[None].float() / 127.5 - 1
 
@@ -81,9 +93,11 @@ def timed(fn, runs: int, warmup: int) -> tuple[float, float, float]:
     return statistics.median(wall), statistics.median(cpu), min(cpu)
 
 
-def speed(cfg: StereoConfig, runs: int, warmup: int) -> dict:
+def speed(cfg: StereoConfig, runs: int, warmup: int, murky: bool = False) -> dict:
     model = cfg.setup()
     img_i, img_j, T_ij, K = synthetic_pair()
+    if murky:
+        img_i, img_j = hazy(img_i, 1), hazy(img_j, 2)
     a, b = to_tensor(img_i), to_tensor(img_j)
     T, Kt = torch.from_numpy(T_ij)[None], torch.from_numpy(K)[None]
     kf = model.encode(a)
@@ -209,6 +223,10 @@ def main() -> None:
     ap.add_argument(
         "--smoothness", type=float, default=None, help="DIS variational refinement alpha"
     )
+    ap.add_argument(
+        "--haze-sigma", type=float, default=None, help="haze_sigma (local contrast window, px)"
+    )
+    ap.add_argument("--hazy", action="store_true", help="time a murky version of the pair")
     ap.add_argument("--sim", type=Path, default=None, help="accuracy on simulated A..H in DIR")
     ap.add_argument("--frames", type=int, default=120, help="camera frames to simulate")
     ap.add_argument("--objects", default="rock", help="objects the camera pass visits (a,b)")
@@ -229,16 +247,19 @@ def main() -> None:
         over["flow_finest_scale"] = args.finest_scale
     if args.smoothness is not None:
         over["flow_smoothness"] = args.smoothness
+    if args.haze_sigma is not None:
+        over["haze_sigma"] = args.haze_sigma
     cfg = StereoConfig(**over)
     out: dict = {"config": cfg.model_dump(mode="json"), "threads": args.threads}
     if args.sim is None:
-        s = speed(cfg, args.runs, args.warmup)
+        s = speed(cfg, args.runs, args.warmup, args.hazy)
         out["speed"] = s
         print(
             f"stereo backend, {W}x{H}, {args.threads} threads, DIS {cfg.flow_preset}, "
             f"flow scale {cfg.flow_scale}, upsample width {cfg.flow_upsample_width}, "
             f"finest scale {cfg.flow_finest_scale}, "
-            f"smoothness {cfg.flow_smoothness}"
+            f"smoothness {cfg.flow_smoothness}, haze sigma {cfg.haze_sigma}"
+            + (", murky pair" if args.hazy else "")
         )
         for key in ("encode", "predict_encoded", "track", "pair"):
             wall, cpu, cmin = (s[key + k] * 1e3 for k in ("_s", "_cpu_s", "_cpu_min_s"))
