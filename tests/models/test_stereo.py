@@ -417,7 +417,7 @@ def test_haze_normalisation_on_a_hazy_pair(pair):
     assert torch.equal(clear_base.X_ii, clear_haze.X_ii)
 
 
-def test_haze_config_is_checked(tmp_path):
+def test_haze_config_is_checked():
     with pytest.raises(ValueError, match="haze_texture"):
         StereoConfig(haze_texture=(0.02, 0.01))
     assert load_stereo_config("stereo_turbid").haze_sigma == 8.0
