@@ -26,6 +26,10 @@ def test_detect_layouts(tmp_path):
     assert detect_layout(tmp_path / "nat" / "meta.json") == "native"
     assert detect_layout(tmp_path / "oas") == "oasis"
     assert detect_layout(tmp_path / "bag2") == "ros"
+    (tmp_path / "zst").mkdir()  # a file-compressed rosbag2 folder
+    (tmp_path / "zst" / "metadata.yaml").write_text("")
+    (tmp_path / "zst" / "zst_0.db3.zstd").write_bytes(b"")
+    assert detect_layout(tmp_path / "zst") == "ros"
     assert detect_layout(tmp_path / "x.bag") == "ros"
     with pytest.raises(DatasetError, match="ROS recording"):
         detect_layout(tmp_path / "x.txt")

@@ -273,6 +273,11 @@ def test_writer_rejects_bad_frames(tmp_path):
     ds.metadata["bad"] = object()
     with pytest.raises(DatasetError, match="JSON"):
         write_native(ds, tmp_path / "d")
+    ds = make_dataset(tmp_path)  # a geometry the reader would refuse: refused before writing
+    ds.acoustic.geometry = dataclasses.replace(ds.acoustic.geometry, elevation_aperture=-0.1)
+    with pytest.raises(DatasetError, match="invalid sonar geometry: elevation_aperture"):
+        write_native(ds, tmp_path / "e")
+    assert not (tmp_path / "e").exists()
 
 
 # --- bad files ---------------------------------------------------------------------------
@@ -405,6 +410,9 @@ def test_tables_validated(native_dir):
     )
     with pytest.raises(DatasetError, match="beam_angles table is not strictly increasing"):
         read_native(native_dir)
+    np.savez(native_dir / "acoustic" / "tables.npz", beam_angles=["a"] * 16, ranges=np.ones(12))
+    with pytest.raises(DatasetError, match="'beam_angles' must hold numbers"):
+        read_native(native_dir)
 
 
 def test_geometry_radians_preserved(tmp_path):
@@ -460,3 +468,21 @@ def test_floor_heightfield_round_trip_and_validation(tmp_path):
     with pytest.raises(DatasetError, match="height must be finite"):
         write_native(bad, tmp_path / "c")
     assert not (tmp_path / "c").exists()
+
+
+def test_occupancy_file_validated(tmp_path):
+    from sonar_mast3r.io.grid import OccupancyGrid
+
+    good = dict(occupied=np.zeros((2, 3, 4), bool), origin=np.zeros(3), voxel_size=np.float64(0.05))
+    np.savez(tmp_path / "occupancy.npz", **good)
+    assert OccupancyGrid.load(tmp_path).shape == (2, 3, 4)
+    for key, value, match in [
+        ("voxel_size", np.array([0.05, 0.05, 0.05]), "'voxel_size' must be one positive number"),
+        ("voxel_size", np.array("x"), "'voxel_size' must be one positive number"),
+        ("voxel_size", np.float64(-1.0), "'voxel_size' must be one positive number"),
+        ("origin", np.array(["a", "b", "c"]), "'origin' must be 3 finite numbers"),
+        ("origin", np.zeros(2), "'origin' must be 3 finite numbers"),
+    ]:
+        np.savez(tmp_path / "occupancy.npz", **{**good, key: value})
+        with pytest.raises(DatasetError, match=match):
+            OccupancyGrid.load(tmp_path)

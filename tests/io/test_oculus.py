@@ -216,6 +216,24 @@ def test_read_oculus_with_trajectory(tmp_path):
     assert "identity" in ds.metadata["import"]["poses"]
     with pytest.raises(RecordingError, match="carries no poses"):
         oc.read_oculus(p)
+    # max_frames counts the frames kept, after those without a pose are dropped
+    late = tmp_path / "late.tum"  # the trajectory starts at the third ping
+    late.write_text("100.2 0 0 0 0 0 0 1\n101.0 1 0 0 0 0 0 1\n")
+    with pytest.warns(UserWarning, match="outside the trajectory"):
+        ds = oc.read_oculus(p, trajectory=late, max_frames=2)
+    assert [f.timestamp for f in ds.acoustic.frames] == [100.2, 100.3]
+
+
+def test_a_log_without_frequency_imports(tmp_path):
+    from sonar_mast3r.io.native import read_native, write_native
+
+    msg = oc.encode_ping(np.zeros((12, 8), np.uint8), np.linspace(-65, 65, 8), 0.01, frequency=0)
+    p = tmp_path / "f0.oculus"
+    oc.write_oculus_log_v1(p, [(1.0, msg), (1.1, msg)])
+    ds = oc.read_oculus(p, identity_poses=True)
+    assert ds.acoustic.geometry.frequency_hz is None  # not recorded, not 0 Hz
+    back = read_native(write_native(ds, tmp_path / "ds"))
+    assert back.acoustic.geometry.frequency_hz is None and len(back.acoustic.frames) == 2
 
 
 @pytest.mark.filterwarnings("ignore::UserWarning")
@@ -265,6 +283,15 @@ def test_cli_imports_an_oculus_log(tmp_path):
     assert len(ds.acoustic.frames) == 4
     for f, (_, m) in zip(ds.acoustic.frames, items, strict=True):
         np.testing.assert_array_equal(f.image, oc.parse_ping(m).image)
+    # bad options: a typed error before the log is read, nothing written
+    for bad in (
+        ["--elevation-aperture", "0"],
+        ["--elevation-aperture", "-5"],
+        ["--max-tf-gap", "0"],
+    ):
+        with pytest.raises(SystemExit) as exc:
+            main(["import", str(p), "--out", str(tmp_path / "bad"), "--identity-poses", *bad])
+        assert exc.value.code == 2 and not (tmp_path / "bad").exists()
 
 
 def test_corpus_replays():

@@ -149,3 +149,31 @@ def test_fuzz_projected_sonar_image(n_r, n_b, code, extra, beams, big):
     assert scan.image.shape == (len(scan.ranges), len(scan.azimuths))
     geo = m.scan_geometry(scan, 0.35, "fuzz")
     assert geo.image_shape() == scan.image.shape
+
+
+@pytest.mark.parametrize("chunk", [618, 207, 512, 7, 5000])
+def test_raw_data_reassembly_keeps_every_ping(chunk):
+    """Oculus pings published as RawData chunks whose edges fall anywhere: none is lost."""
+    from sonar_mast3r.io.oculus import encode_ping, parse_ping
+    from sonar_mast3r.io.ros import msgdefs
+    from sonar_mast3r.io.ros.reader import RosImportConfig, _Stream
+    from sonar_mast3r.io.sync import TransformBuffer
+
+    img = np.zeros((50, 8), np.uint8)
+    pings = [encode_ping(img, np.linspace(-30, 30, 8), 0.01, ping_id=k) for k in range(4)]
+    assert len(pings[0]) == 618
+    status = b"\x53\x4f" + bytes(14)  # a 16-byte non-ping message (payload size 0)
+    stream = b"junk" + pings[0] + status + b"".join(pings[1:])
+    st = _Stream("sonar", "/raw", msgdefs.RAW_DATA, RosImportConfig(), TransformBuffer(), "x")
+    fire = NS(data=np.frombuffer(status, np.uint8), direction=0)  # the other direction
+    got = []
+    for i in range(0, len(stream), chunk):
+        assert st._reassemble(fire, i) == []
+        part = NS(data=np.frombuffer(stream[i : i + chunk], np.uint8), direction=1)
+        got += [(t, parse_ping(data).ping_id) for _, t, data in st._reassemble(part, i)]
+    assert [p for _, p in got] == [0, 1, 2, 3]
+    # each ping carries the time of the chunk it started in
+    starts = [4, 4 + 618 + 16, 4 + 2 * 618 + 16, 4 + 3 * 618 + 16]
+    assert [t for t, _ in got] == [s // chunk * chunk for s in starts]
+    n_chunks = -(-len(stream) // chunk)
+    assert st.rep.other == n_chunks + 2  # the fire messages, the junk, the status message

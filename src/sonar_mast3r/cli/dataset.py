@@ -30,7 +30,10 @@ def info(
     dataset: Path = typer.Argument(..., help=_DATASET_HELP),
     as_json: bool = typer.Option(False, "--json", help="Print the summary as JSON to stdout."),
     max_frames: int | None = typer.Option(
-        None, min=0, help="Native and OASIS datasets: read only the first N frames of each pass."
+        None,
+        min=0,
+        help="Native datasets: read only the first N frames of each pass; OASIS: of the "
+        "sonar pass (its few camera frames are all read).",
     ),
 ) -> None:
     """Summarise a dataset: frames, sonar, camera, time span, trajectory, ground truth.
@@ -99,7 +102,10 @@ def convert(
     overwrite: bool = typer.Option(False, "--overwrite", help="Replace an existing --out."),
     jpg: bool = typer.Option(False, "--jpg", help="Store camera images as JPEG (lossy)."),
     max_frames: int | None = typer.Option(
-        None, min=0, help="Native and OASIS datasets: keep only the first N frames of each pass."
+        None,
+        min=0,
+        help="Native datasets: keep only the first N frames of each pass; OASIS: of the "
+        "sonar pass (its few camera frames are all kept).",
     ),
 ) -> None:
     """Convert a dataset of any layout (e.g. an OASIS folder) to the native format.
@@ -141,7 +147,7 @@ def _print_summary(console: Any, s: dict[str, Any]) -> None:
             "sonar",
             f"{g['model']}, {g['n_beams']} beams x {g['n_ranges']} ranges, "
             f"{g['range_m'][0]:g}-{g['range_m'][1]:g} m, {g['azimuth_fov_deg']:.1f} x "
-            f"{g['elevation_aperture_deg']:.1f} deg, {g['frequency_hz'] / 1e6:g} MHz",
+            f"{g['elevation_aperture_deg']:.1f} deg, {_mhz(g['frequency_hz'])}",
         )
         table.add_row(
             "sonar images",
@@ -197,3 +203,7 @@ def _traj(p: dict[str, Any]) -> str:
 
 def _fmt(v: float | None) -> str:
     return "-" if v is None else f"{v:.1f}"
+
+
+def _mhz(hz: float | None) -> str:
+    return "frequency not recorded" if hz is None else f"{hz / 1e6:g} MHz"

@@ -7,7 +7,7 @@ from pathlib import Path
 
 import typer
 
-from sonar_mast3r.errors import RecordingError
+from sonar_mast3r.errors import ConfigError, DatasetError, RecordingError
 
 
 def register(app: typer.Typer) -> None:
@@ -98,12 +98,19 @@ def import_recording(
     if out is None:
         raise RecordingError("--out DATASET is required (or use --list to inspect SOURCE)")
     if out.exists() and not overwrite:  # fail before a long read, not after it
-        from sonar_mast3r.errors import DatasetError
-
         raise DatasetError(out, "already exists (pass --overwrite to replace it)")
     from sonar_mast3r.io.sync import SyncConfig
 
-    sync = SyncConfig(sonar_offset=sonar_offset, camera_offset=camera_offset, max_tf_gap=max_tf_gap)
+    if elevation_aperture is not None and not 0.0 < elevation_aperture < 180.0:
+        raise ConfigError(
+            f"--elevation-aperture must be in (0, 180) degrees, got {elevation_aperture}"
+        )
+    try:
+        sync = SyncConfig(
+            sonar_offset=sonar_offset, camera_offset=camera_offset, max_tf_gap=max_tf_gap
+        )
+    except ValueError as exc:  # pydantic's ValidationError is a ValueError
+        raise ConfigError(f"invalid import option: {exc}") from None
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
         if suffix == ".oculus":
@@ -117,7 +124,9 @@ def import_recording(
                 identity_poses=identity_poses,
                 time_offset=sonar_offset,
                 max_gap=max_tf_gap,
-                elevation_aperture=math.radians(elevation_aperture or 20.0),
+                elevation_aperture=math.radians(
+                    20.0 if elevation_aperture is None else elevation_aperture
+                ),
                 max_frames=max_frames,
                 stride=stride,
             )
@@ -146,8 +155,6 @@ def import_recording(
                     max_frames=max_frames,
                 )
             except ValueError as exc:
-                from sonar_mast3r.errors import ConfigError
-
                 raise ConfigError(f"invalid import option: {exc}") from None
             dataset = read_recording(source, cfg, progress=True)
     for w in caught:

@@ -6,6 +6,7 @@ Voxel ``(a, b, c)`` covers ``origin + [a, a+1) * voxel_size`` on each axis; its 
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -83,12 +84,16 @@ class OccupancyGrid:
         occ = data["occupied"]
         if occ.ndim != 3:
             raise DatasetError(path, f"'occupied' has shape {occ.shape}, expected (X, Y, Z)")
-        origin = np.asarray(data["origin"], dtype=np.float64)
-        voxel = float(data["voxel_size"])
+        try:
+            origin = np.asarray(data["origin"], dtype=np.float64)
+        except (TypeError, ValueError):
+            origin = np.full(0, np.nan)  # not numbers: reported below
         if origin.shape != (3,) or not np.all(np.isfinite(origin)):
-            raise DatasetError(path, f"'origin' must be 3 finite numbers, got {origin!r}")
+            raise DatasetError(path, f"'origin' must be 3 finite numbers, got {data['origin']!r}")
+        v = data["voxel_size"]
+        voxel = float(v) if v.shape == () and v.dtype.kind in "fiu" else math.nan
         if not (np.isfinite(voxel) and voxel > 0):
-            raise DatasetError(path, f"'voxel_size' must be positive, got {voxel!r}")
+            raise DatasetError(path, f"'voxel_size' must be one positive number, got {v!r}")
         counts = {}
         for key in ("obs_count", "occ_count"):
             if key in data:

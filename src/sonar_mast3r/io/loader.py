@@ -52,8 +52,10 @@ def detect_layout(path: str | Path) -> DatasetKind:
         return "native"
     if (path / OASIS_MARKER).is_file():
         return "oasis"
+    # A rosbag2 folder; file-compressed bags store "<name>.db3.zstd" / "<name>.mcap.zstd".
+    bag_files = (".db3", ".mcap", ".db3.zstd", ".mcap.zstd")
     if (path / "metadata.yaml").is_file() and any(
-        p.suffix.lower() in (".db3", ".mcap") for p in path.iterdir()
+        p.name.lower().endswith(bag_files) for p in path.iterdir()
     ):
         return "ros"
     raise DatasetError(

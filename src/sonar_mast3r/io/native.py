@@ -112,7 +112,8 @@ class GeometryMeta(_Strict):
     layout: Literal["polar", "cartesian"]
     cartesian_width: int | None = Field(default=None, gt=0)
     cartesian_mirrored: bool = False
-    frequency_hz: float = Field(gt=0.0)
+    frequency_hz: float | None = Field(default=None, gt=0.0)
+    """``None`` (JSON null): the recording did not say."""
     model: str = ""
     explicit_tables: bool = False
     """True: the tables are the geometry's own ``beam_angles_table`` / ``ranges_table``."""
@@ -286,7 +287,8 @@ def write_native(
             )
         if dataset.ground_truth is not None:
             meta["ground_truth"] = _write_ground_truth(dataset, tmp, target)
-        DatasetMeta.model_validate(meta)  # the writer must produce what the reader accepts
+        # the writer must produce what the reader accepts
+        _check_meta(DatasetMeta, meta, target, "dataset metadata")
         (tmp / META_FILE).write_text(
             json.dumps(meta, indent=2, default=_json_default) + "\n", encoding="utf-8"
         )
@@ -434,7 +436,7 @@ def _write_pose_csv(path: Path, frames: Sequence[SonarFrame | CameraFrame]) -> N
 
 
 def _write_pose_rows(path: Path, idx: np.ndarray, t: np.ndarray, poses: np.ndarray) -> None:
-    # %.17g round-trips float64 exactly.
+    # repr() is the shortest string that reads back as the same float64.
     lines = [",".join(POSE_COLUMNS)]
     flat = poses[:, :3, :].reshape(len(poses), 12)
     for i, ti, row in zip(idx, t, flat, strict=True):
@@ -453,7 +455,7 @@ def _geometry_meta(g: SonarGeometry) -> dict[str, Any]:
         "layout": g.layout,
         "cartesian_width": None if g.cartesian_width is None else int(g.cartesian_width),
         "cartesian_mirrored": bool(g.cartesian_mirrored),
-        "frequency_hz": float(g.frequency_hz),
+        "frequency_hz": None if g.frequency_hz is None else float(g.frequency_hz),
         "model": g.model,
         "explicit_tables": g.beam_angles_table is not None or g.ranges_table is not None,
     }
@@ -527,6 +529,7 @@ def _check_depth(depth: np.ndarray, cam: CameraModel, src: Any) -> None:
 
 def _check_acoustic(ac: AcousticPass, target: Path) -> None:
     g = ac.geometry
+    _check_meta(GeometryMeta, _geometry_meta(g), target, "sonar geometry")
     shape = g.image_shape()
     _check_tables(g.beam_angles(), g.ranges(), g, target / "acoustic")
     dtype = str(ac.frames[0].image.dtype) if ac.frames else "uint8"
@@ -539,6 +542,8 @@ def _check_acoustic(ac: AcousticPass, target: Path) -> None:
 
 
 def _check_optical(op: OpticalPass, target: Path) -> None:
+    meta = _camera_meta(op.camera)
+    _check_meta(FisheyeMeta if meta["model"] == "fisheye" else PinholeMeta, meta, target, "camera")
     for k, f in enumerate(op.frames):
         src = f"{target} (optical frame {k})"
         _check_camera_image(f.image, op.camera, src)
@@ -692,8 +697,7 @@ def _read_acoustic(
         frequency_hz=gm.frequency_hz,
         model=gm.model,
     )
-    beams = np.asarray(tables["beam_angles"], dtype=np.float64)
-    ranges = np.asarray(tables["ranges"], dtype=np.float64)
+    beams, ranges = (_numbers(tables[k], tables_file, k) for k in ("beam_angles", "ranges"))
     _check_tables(beams, ranges, base, tables_file)
     geometry = (
         dataclasses.replace(base, beam_angles_table=beams, ranges_table=ranges)
@@ -890,6 +894,13 @@ def _load_npz(path: Path, keys: Sequence[str]) -> dict[str, np.ndarray]:
         ) from None
 
 
+def _numbers(arr: np.ndarray, path: Path, name: str) -> np.ndarray:
+    """``arr`` as float64; a :class:`DatasetError` if it holds no numbers (strings, say)."""
+    if arr.dtype.kind not in "fiu":
+        raise DatasetError(path, f"{name!r} must hold numbers, got dtype {arr.dtype}")
+    return arr.astype(np.float64)
+
+
 def _existing(root: Path, rel: str) -> Path:
     p = Path(rel)
     if p.is_absolute() or ".." in p.parts:
@@ -898,6 +909,14 @@ def _existing(root: Path, rel: str) -> Path:
     if not full.is_file():
         raise DatasetError(full, "file listed in the dataset metadata is missing")
     return full
+
+
+def _check_meta(model: type[BaseModel], meta: dict[str, Any], target: Path, what: str) -> None:
+    """Validate ``meta`` against the reader's schema; a :class:`DatasetError` if it fails."""
+    try:
+        model.model_validate(meta)
+    except ValidationError as exc:
+        raise DatasetError(target, f"invalid {what}: {_pydantic_problems(exc)}") from None
 
 
 def _pydantic_problems(exc: ValidationError) -> str:

@@ -366,7 +366,7 @@ def ping_geometry(
         azimuth_fov=float(b[-1] - b[0] + step),
         elevation_aperture=elevation_aperture,
         layout="polar",
-        frequency_hz=ping.frequency or 0.0,
+        frequency_hz=ping.frequency if ping.frequency > 0 else None,  # 0: not logged
         model="Oculus",
         beam_angles_table=b.copy(),
     )
@@ -664,8 +664,6 @@ def read_oculus(
     log = read_oculus_log(path)
     t = log.times[::stride] + time_offset
     pings = log.pings[::stride]
-    if max_frames is not None:
-        t, pings = t[:max_frames], pings[:max_frames]
     keep = monotonic_mask(t)
     report = {
         "source": str(path),
@@ -695,6 +693,8 @@ def read_oculus(
     frames = []
     changed = 0
     for ping, ts, Ti, ok in zip(pings, t, T, valid, strict=True):
+        if max_frames is not None and len(frames) >= max_frames:
+            break  # counts the frames kept, as the ROS importer does
         if not ok:
             continue
         g = ping_geometry(ping, elevation_aperture)

@@ -46,7 +46,8 @@ class SonarGeometry:
     """Width of the cartesian fan image; ``None`` derives it (see :meth:`cartesian_shape`)."""
     cartesian_mirrored: bool = False
     """True when cartesian images are stored left-right mirrored (Oculus driver)."""
-    frequency_hz: float = 1.2e6
+    frequency_hz: float | None = 1.2e6
+    """Carrier frequency in Hz; ``None`` when a recording does not say."""
     model: str = "Oculus M3000d"
     beam_angles_table: np.ndarray | None = field(default=None, repr=False)
     """Optional explicit beam azimuths (n_beams,) in radians, increasing."""

@@ -188,7 +188,7 @@ def scan_geometry(scan: SonarScan, elevation_aperture: float, model: str) -> Son
         azimuth_fov=float(az[-1] - az[0] + step_a),
         elevation_aperture=elevation_aperture,
         layout="polar",
-        frequency_hz=scan.frequency,
+        frequency_hz=scan.frequency if scan.frequency > 0 else None,  # 0 or NaN: not set
         model=model,
         beam_angles_table=az.copy(),
         ranges_table=r.copy(),

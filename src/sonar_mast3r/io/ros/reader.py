@@ -35,6 +35,7 @@ from sonar_mast3r.io.camera import CameraFrame
 from sonar_mast3r.io.dataset import AcousticPass, Calibration, Dataset, OpticalPass
 from sonar_mast3r.io.oculus import (
     MAX_MESSAGE_BYTES,
+    OCULUS_ID,
     is_ping_message,
     parse_ping,
     ping_geometry,
@@ -48,6 +49,7 @@ from sonar_mast3r.io.sync import SyncConfig, TransformBuffer, find_gaps
 
 ROS_SUFFIXES = (".bag", ".db3", ".mcap")
 DEFAULT_ELEVATION_DEG = 20.0  # Oculus M3000d vertical aperture
+_OCULUS_MAGIC = OCULUS_ID.to_bytes(2, "little")  # every Oculus message starts with it
 
 
 class RosImportConfig(BaseModel):
@@ -606,16 +608,21 @@ class _Stream:
         self.last = -math.inf
         self.origin_ns = 0
         self.first_rel = 0.0
-        self._pending: tuple | None = None  # a partial Oculus message (RawData chunks)
+        # RawData: per direction, the bytes not yet parsed, with the msg and time of the
+        # chunk they start in
+        self._streams: dict[int, tuple[bytes, Any, int]] = {}
         self._payload = b""
 
     def add(self, msg, t_ns: int, base: str | None) -> str | None:
+        if self.msgtype != defs.RAW_DATA:
+            return self._add(msg, t_ns, base)
+        for first, t0, payload in self._reassemble(msg, t_ns):
+            self._payload = payload
+            base = self._add(first, t0, base)
+        return base
+
+    def _add(self, msg, t_ns: int, base: str | None) -> str | None:
         rep, cfg = self.rep, self.cfg
-        if self.msgtype == defs.RAW_DATA:
-            got = self._reassemble(msg, t_ns)
-            if got is None:
-                return base
-            msg, t_ns, self._payload = got
         rep.messages += 1
         if (rep.messages - 1) % cfg.stride or (
             cfg.max_frames is not None and len(self.frames) >= cfg.max_frames
@@ -662,31 +669,43 @@ class _Stream:
             self.frames.append(frame)
         return self.base
 
-    def _reassemble(self, msg, t_ns: int):
+    def _reassemble(self, msg, t_ns: int) -> list[tuple[Any, int, bytes]]:
         """Whole Oculus ping messages from ``apl_msgs/RawData`` chunks.
 
-        A driver publishes the bytes it read from the sonar's socket; a message may span
-        several RawData messages. Returns ``(first chunk's msg, its time, message bytes)`` once
-        a ping is complete, else None (chunk kept, or not a ping: counted as ``other``).
+        A driver publishes the bytes it read from (or sent to) the sonar's socket, a stream
+        per ``direction``: one message may span several chunks, and one chunk may end a
+        message and start the next. Returns every ping this chunk completes as ``(msg of the
+        chunk it started in, that chunk's time, message bytes)``; other messages (fire
+        commands, status) and bytes outside any message count as ``other``.
         """
-        data = bytes(np.asarray(msg.data, dtype=np.uint8))
-        if self._pending is not None:
-            buf, first, t0, need = self._pending
-            buf += data
-            if len(buf) < need:
-                self._pending = (buf, first, t0, need)
-                return None
-            self._pending = None
-            data, msg, t_ns = buf[:need], first, t0
-        elif len(data) >= 16 and data[:2] == b"\x53\x4f":
-            need = 16 + int.from_bytes(data[10:14], "little")
-            if len(data) < need and need <= MAX_MESSAGE_BYTES:
-                self._pending = (data, msg, t_ns, need)
-                return None
-        if not is_ping_message(data):
-            self.rep.other += 1  # e.g. fire messages sent to the sonar, status messages
-            return None
-        return msg, t_ns, data
+        chunk = bytes(np.asarray(msg.data, dtype=np.uint8))
+        key = int(getattr(msg, "direction", 0))
+        buf, first, t0 = self._streams.pop(key, (b"", msg, t_ns))
+        buf += chunk
+        pings: list[tuple[Any, int, bytes]] = []
+        pos = 0
+        while len(buf) - pos >= 2:
+            header = buf[pos : pos + 2] == _OCULUS_MAGIC
+            if header and len(buf) - pos < 16:
+                break  # the header's rest comes in the next chunk
+            need = 16 + int.from_bytes(buf[pos + 10 : pos + 14], "little") if header else 0
+            if not header or need > MAX_MESSAGE_BYTES:
+                self.rep.other += 1  # not a message: resynchronise on the next header
+                nxt = buf.find(_OCULUS_MAGIC, pos + 1)
+                pos = nxt if nxt >= 0 else len(buf) - buf.endswith(_OCULUS_MAGIC[:1])
+                first, t0 = msg, t_ns
+                continue
+            if len(buf) - pos < need:
+                break  # the rest comes in later chunks
+            message, pos = buf[pos : pos + need], pos + need
+            if is_ping_message(message):
+                pings.append((first, t0, message))
+            else:
+                self.rep.other += 1  # e.g. fire messages sent to the sonar, status messages
+            first, t0 = msg, t_ns  # whatever follows starts in this chunk
+        if pos < len(buf):
+            self._streams[key] = (buf[pos:], first, t0)
+        return pings
 
     def _decode(self, msg, where: str, t: float, T: np.ndarray):
         cfg = self.cfg
