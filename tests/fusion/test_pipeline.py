@@ -99,6 +99,10 @@ def test_config_presets_and_validation(tmp_path) -> None:
     bad.write_text("thresholds: {tau_x: 1}\n")
     with pytest.raises(ConfigError, match="tau_x"):
         load_fusion_config(bad)
+    for sp in ("[2.0, 0.5]", "[-1.0, 2.0]", "[1.1, 2.0]"):  # s_p = 1 must stay admissible
+        bad.write_text(f"scale: {{sp_range: {sp}}}\n")
+        with pytest.raises(ConfigError, match="sp_range"):
+            load_fusion_config(bad)
     child = tmp_path / "child.yaml"
     child.write_text("inherit: fusion_base.yaml\nseed: 3\n")
     (tmp_path / "fusion_base.yaml").write_text("thresholds: {tau_q: 2.5}\n")
@@ -127,6 +131,12 @@ def test_strided_acoustic_camera_sees_the_strided_pixels() -> None:
     assert torch.allclose(sub, full[2::4, 2::4], atol=1e-6)
     res = run_offline(pipe, ds.optical.frames)
     assert res[0].mode == "keyframe" and abs(res[1].s_m * pipe._last_s_m) > 0
+    # strides that leave (almost) no pixel fail when the pipeline is built, not mid-run
+    H, W = pipe.H, pipe.W
+    with pytest.raises(ConfigError, match="query_stride"):
+        build(ds, small_config(matching={"query_stride": 2 * max(H, W)}))
+    with pytest.raises(ConfigError, match=r"acoustic_stride .* fewer than scale\.min_pixels"):
+        build(ds, small_config(scale={"acoustic_stride": max(H, W)}))
 
 
 def test_pose_needing_backend_skips_frames_without_parallax() -> None:

@@ -420,4 +420,10 @@ def test_haze_normalisation_on_a_hazy_pair(pair):
 def test_haze_config_is_checked():
     with pytest.raises(ValueError, match="haze_texture"):
         StereoConfig(haze_texture=(0.02, 0.01))
+    with pytest.raises(ValueError, match="desc_scales"):
+        StereoConfig(desc_scales=())
+    with pytest.raises(ValueError, match="desc_scales"):
+        StereoConfig(desc_scales=((1.0, 0),))
+    with pytest.raises(ValueError, match="min_depth"):
+        StereoConfig(min_depth=5.0, max_depth=1.0)
     assert load_stereo_config("stereo_turbid").haze_sigma == 8.0

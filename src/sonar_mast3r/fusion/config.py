@@ -82,6 +82,13 @@ class ScaleConfig(_Cfg):
     )
     ratio_level: float = Field(0.95, gt=0, le=1, description="occ/obs level of the ratio surface")
 
+    @model_validator(mode="after")
+    def _sp_range(self) -> ScaleConfig:
+        lo, hi = self.sp_range
+        if not 0 < lo <= 1 <= hi:  # s_p = 1 (no refinement) must be admissible
+            raise ValueError(f"sp_range must satisfy 0 < low <= 1 <= high, got {self.sp_range}")
+        return self
+
 
 class MatchingConfig(_Cfg):
     """Projective matching (spec §5.5) plus the query stride (CPU speed)."""

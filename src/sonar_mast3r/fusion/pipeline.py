@@ -35,7 +35,7 @@ from typing import Any, Protocol
 import numpy as np
 import torch
 
-from sonar_mast3r.errors import PoseError, SonarMast3rError
+from sonar_mast3r.errors import ConfigError, PoseError, SonarMast3rError
 from sonar_mast3r.fusion import sim3
 from sonar_mast3r.fusion.config import FusionConfig
 from sonar_mast3r.fusion.graph import Factor, FactorGraph, GraphNode, GraphParams, align_poses
@@ -201,6 +201,20 @@ class _Timer:
         self._t, self._c = now, cpu
 
 
+def _check_strides(config: FusionConfig, H: int, W: int, acoustic: PinholeCamera) -> None:
+    """Strides that leave too few pixels of an (H, W) camera fail here, not mid-run."""
+    st = config.matching.query_stride
+    if st // 2 >= min(H, W):
+        raise ConfigError(f"matching.query_stride {st} leaves no query pixel in a {W}x{H} image")
+    n = acoustic.width * acoustic.height
+    if n < config.scale.min_pixels:
+        raise ConfigError(
+            f"scale.acoustic_stride {config.scale.acoustic_stride} leaves {n} acoustic pixels "
+            f"of a {W}x{H} image, fewer than scale.min_pixels ({config.scale.min_pixels}): "
+            "s_m could never be fitted"
+        )
+
+
 class Pipeline:
     """Streaming Sonar-MASt3R: call :meth:`step` with each camera frame, in time order."""
 
@@ -234,6 +248,7 @@ class Pipeline:
             (c.cx - self._a_off) / st,
             (c.cy - self._a_off) / st,
         )
+        _check_strides(config, self.H, self.W, self.acoustic_camera)
         th = config.thresholds
         g = config.graph
         self.graph = FactorGraph(

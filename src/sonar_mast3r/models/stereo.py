@@ -38,7 +38,14 @@ import numpy as np
 import torch
 import torch.nn.functional as F  # noqa: N812
 import yaml
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
+from pydantic import (
+    BaseModel,
+    ConfigDict,
+    Field,
+    ValidationError,
+    field_validator,
+    model_validator,
+)
 
 from sonar_mast3r.errors import ConfigError
 from sonar_mast3r.models.base import EncodedImage, PairPrediction, PointmapModel
@@ -103,6 +110,14 @@ class StereoConfig(BaseModel):
 
     desc_scales: tuple[tuple[float, int], ...] = ((1.0, 1), (2.0, 2), (4.0, 4))
     """Descriptor scales as (Gaussian sigma [px], sampling dilation [px]); 8 dims per scale."""
+
+    @field_validator("desc_scales")
+    @classmethod
+    def _scales(cls, v: tuple[tuple[float, int], ...]) -> tuple[tuple[float, int], ...]:
+        if not v or any(not (sigma > 0 and r >= 1) for sigma, r in v):
+            raise ValueError(f"desc_scales needs at least one (sigma > 0, dilation >= 1), got {v}")
+        return v
+
     flow_sigma: float = Field(0.3, gt=0.0)
     """Flow error [px] assumed for a consistent match (DIS accuracy on good texture)."""
     rel_depth_ref: float = Field(0.02, gt=0.0)
@@ -122,6 +137,15 @@ class StereoConfig(BaseModel):
     min_depth: float = Field(0.02, gt=0.0)
     """Triangulated depths [m] outside [min_depth, max_depth] are invalid (C = 1)."""
     max_depth: float = Field(10.0, gt=0.0)
+
+    @model_validator(mode="after")
+    def _depth_range(self) -> StereoConfig:
+        if not self.min_depth < self.max_depth:
+            raise ValueError(
+                f"min_depth ({self.min_depth}) must be below max_depth ({self.max_depth})"
+            )
+        return self
+
     fallback_depth: float = Field(1.0, gt=0.0)
     """Depth [m] along the ray given to pixels with no valid triangulation (with C = 1)."""
     min_baseline: float = Field(1e-4, ge=0.0)
