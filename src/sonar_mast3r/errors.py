@@ -7,6 +7,7 @@ was wrong, where (a file, a key, a frame), and what to do about it.
 from __future__ import annotations
 
 from pathlib import Path
+from typing import Any
 
 
 class SonarMast3rError(Exception):
@@ -44,3 +45,10 @@ class RecordingError(SonarMast3rError):
 
 class DeviceError(SonarMast3rError):
     """The requested compute device is not available."""
+
+
+def validation_problems(exc: Any) -> str:
+    """A pydantic ``ValidationError`` as one line: ``key.path: problem; ...``."""
+    return "; ".join(
+        f"{'.'.join(str(p) for p in e['loc']) or '<root>'}: {e['msg']}" for e in exc.errors()
+    )

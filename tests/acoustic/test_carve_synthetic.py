@@ -247,3 +247,6 @@ def test_yaml_presets_and_bad_yaml(tmp_path):
         CarveConfig.from_yaml(bad)
     with pytest.raises(ConfigError, match="not found"):
         CarveConfig.from_yaml(tmp_path / "missing.yaml")
+    # a packaged preset by name, as every --config takes one
+    assert CarveConfig.from_yaml("acoustic_fine") == CarveConfig.preset("acoustic_fine")
+    assert CarveConfig.from_yaml("acoustic_fine.yaml").voxel_size == 0.01

@@ -95,6 +95,7 @@ def test_seeds_markdown_lists_groups_presets_and_objects(rows_by_seed):
         (["--methods", "sonar-mast3r,oasis"], "--methods"),
         (["--seed", "1", "--seed", "1"], "each seed once"),
         (["--presets", "AZ"], "unknown letters"),
+        (["--presets", ""], "unknown letters"),
         (["--config", "no-such-fusion.yaml"], "no such file"),
     ],
 )
@@ -109,6 +110,19 @@ def test_benchmark_cli_rejects_bad_options_before_simulating(tmp_path, args, mes
     assert res.exit_code != 0
     assert isinstance(res.exception, ConfigError) and message in str(res.exception)
     assert not out.exists()  # nothing simulated, nothing written
+
+
+def test_benchmark_and_demo_reject_an_unknown_device_before_writing(tmp_path):
+    from typer.testing import CliRunner
+
+    from sonar_mast3r.cli.main import build_app
+    from sonar_mast3r.errors import DeviceError
+
+    for cmd in (["benchmark", "turbidity"], ["demo", "--backend", "stereo"]):
+        out = tmp_path / cmd[0]
+        res = CliRunner().invoke(build_app(), [*cmd, "--out", str(out), "--device", "foo"])
+        assert isinstance(res.exception, DeviceError) and "unknown device" in str(res.exception)
+        assert not out.exists()
 
 
 def test_run_over_seeds_writes_one_folder_per_seed_and_the_summary(

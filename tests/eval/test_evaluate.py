@@ -149,3 +149,7 @@ def test_no_reconstruction_and_grid_only(tmp_path, toy_gt, prepared):
     res.write(tmp_path / "metrics.json")
     m = json.loads((tmp_path / "metrics.json").read_text())
     assert m["reconstruction_produced"] is False and m["surface"]["scene"] is None
+    assert m["method"] == "acoustic grid"  # not a fusion run that failed
+    from sonar_mast3r.eval.report import summary_markdown
+
+    assert "occupancy grid only" in summary_markdown(res)

@@ -12,6 +12,7 @@ from typer.testing import CliRunner
 
 import sonar_mast3r.cli.run as run_cli
 from sonar_mast3r.cli.main import build_app
+from sonar_mast3r.errors import ConfigError
 from sonar_mast3r.fusion import sim3
 from sonar_mast3r.fusion.config import load_fusion_config
 from sonar_mast3r.fusion.outputs import OUTPUT_FILES, read_ply_points
@@ -237,6 +238,12 @@ def test_cli_errors_are_typed(on_disk, tmp_path) -> None:
     )
     assert r.exit_code != 0
     assert "checkpoint" in str(r.exception) + r.output
+    # an --out that names a file fails before any work, not after the fusion
+    afile = tmp_path / "afile"
+    afile.write_text("")
+    args = ["run", str(ds_path), "--acoustic", str(grid_dir), "--out", str(afile)]
+    r = CliRunner().invoke(build_app(), args)
+    assert isinstance(r.exception, ConfigError) and "not a folder" in str(r.exception)
 
 
 def test_cli_falls_back_to_the_acoustic_model_when_optics_fail(on_disk, tmp_path, monkeypatch):

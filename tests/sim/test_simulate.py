@@ -154,3 +154,29 @@ def test_cli_simulate(tmp_path, capsys):
         main(["simulate", "--preset", "A", "--ntu", "3", "--out", str(tmp_path / "x")])
     assert e.value.code == 2
     assert "exactly one" in capsys.readouterr().err
+
+
+def test_cli_simulate_keeps_what_the_config_file_says(tmp_path, capsys):
+    """Options not given leave the --config file's values alone (seed, size, frame counts)."""
+    from sonar_mast3r.cli.main import main
+    from sonar_mast3r.io.native import read_native
+
+    cfg = tmp_path / "mine.yaml"
+    cfg.write_text(
+        "seed: 5\ncamera_frames: 2\nsonar_frames: 2\ncamera: {width: 64, height: 48}\n"
+        "sonar: {el_rays: 8}\nscene: {objects: [brick]}\n"
+    )
+    out = tmp_path / "ds"
+    with pytest.raises(SystemExit) as e:
+        main(["simulate", "--preset", "A", "--config", str(cfg), "--out", str(out)])
+    assert e.value.code == 0
+    ds = read_native(out)
+    assert ds.metadata["seed"] == 5 and len(ds.optical.frames) == 2
+    assert len(ds.acoustic.frames) == 2 and ds.optical.frames[0].image.shape == (48, 64, 3)
+    # an existing dataset is refused before anything is rendered, naming the flag
+    with pytest.raises(SystemExit) as e:
+        main(["simulate", "--preset", "A", "--config", str(cfg), "--out", str(out)])
+    assert e.value.code == 2 and "--overwrite" in " ".join(capsys.readouterr().err.split())
+    with pytest.raises(SystemExit) as e:  # --preset all writes OUT/A..H, not into a dataset
+        main(["simulate", "--preset", "all", "--config", str(cfg), "--out", str(out)])
+    assert e.value.code == 2 and "is a dataset" in " ".join(capsys.readouterr().err.split())

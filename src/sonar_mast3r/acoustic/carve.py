@@ -30,7 +30,7 @@ import torch
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
 from sonar_mast3r.acoustic.preprocess import PreprocessConfig
-from sonar_mast3r.errors import ConfigError, DatasetError
+from sonar_mast3r.errors import ConfigError, DatasetError, validation_problems
 from sonar_mast3r.io.dataset import AcousticPass
 from sonar_mast3r.io.grid import OccupancyGrid
 from sonar_mast3r.io.poses import validate_pose
@@ -39,6 +39,8 @@ from sonar_mast3r.runtime import resolve_device
 
 CarveMode = Literal["exact", "reference"]
 Vec3 = Annotated[list[float], Field(min_length=3, max_length=3)]
+ACOUSTIC_PRESETS = ("acoustic", "acoustic_fine", "acoustic_reference")
+"""Packaged carving presets (``sonar_mast3r/configs/<name>.yaml``)."""
 
 
 class CarveConfig(BaseModel):
@@ -83,12 +85,15 @@ class CarveConfig(BaseModel):
 
     @classmethod
     def from_yaml(cls, path: str | Path) -> CarveConfig:
-        """Read a YAML preset (see ``sonar_mast3r/configs/acoustic*.yaml``)."""
+        """Read a YAML file, or a packaged preset by name (``acoustic``, ``acoustic_fine``,
+        ``acoustic_reference``: ``sonar_mast3r/configs/acoustic*.yaml``)."""
         import yaml
 
         path = Path(path)
+        if not path.is_file() and str(path.with_suffix("")) in ACOUSTIC_PRESETS:
+            path = Path(__file__).resolve().parents[1] / "configs" / f"{path.stem}.yaml"
         if not path.is_file():
-            raise ConfigError(f"{path}: acoustic config file not found")
+            raise ConfigError(f"{path}: acoustic config file not found (nor a packaged preset)")
         try:
             raw = yaml.safe_load(path.read_text(encoding="utf-8")) or {}
             if not isinstance(raw, dict):
@@ -97,7 +102,9 @@ class CarveConfig(BaseModel):
         except yaml.YAMLError as exc:
             raise ConfigError(f"{path}: not valid YAML: {exc}") from None
         except ValidationError as exc:
-            raise ConfigError(f"{path}: invalid acoustic config: {_errors(exc)}") from None
+            raise ConfigError(
+                f"{path}: invalid acoustic config: {validation_problems(exc)}"
+            ) from None
 
     @classmethod
     def preset(cls, name: str = "acoustic", **overrides: Any) -> CarveConfig:
@@ -135,13 +142,7 @@ class CarveConfig(BaseModel):
         try:
             return cls.model_validate(base)
         except ValidationError as exc:
-            raise ConfigError(f"invalid acoustic config: {_errors(exc)}") from None
-
-
-def _errors(exc: ValidationError) -> str:
-    return "; ".join(
-        f"{'.'.join(str(p) for p in e['loc']) or '<root>'}: {e['msg']}" for e in exc.errors()
-    )
+            raise ConfigError(f"invalid acoustic config: {validation_problems(exc)}") from None
 
 
 @dataclass(frozen=True)

@@ -36,11 +36,11 @@ def acoustic(
     device: str | None = typer.Option(
         None, "--device", help="cpu (default), cuda, cuda:N or auto."
     ),
-    config: Path | None = typer.Option(
+    config: str | None = typer.Option(
         None,
         "--config",
-        help="YAML carving config (see sonar_mast3r/configs/acoustic*.yaml); "
-        "command-line options override it.",
+        help="YAML carving config, or a packaged preset name (acoustic, acoustic_fine, "
+        "acoustic_reference); command-line options override it.",
     ),
     mesh_format: str = typer.Option("ply", "--mesh-format", help="ply, obj or glb."),
     max_frames: int | None = typer.Option(
@@ -50,7 +50,7 @@ def acoustic(
     """Carve the sonar frames of DATASET into an occupancy grid (OASIS space carving).
 
     Reads the acoustic pass (images + sonar poses) of DATASET. Writes OUT/occupancy.npz
-    (occupied, obs_count, occ_count, origin, voxel_size), OUT/acoustic_mesh.<fmt>
+    (occupied, obs_count, occ_count, origin, voxel_size), OUT/acoustic_mesh.FMT
     (marching cubes at iso 0.5) and OUT/acoustic_stats.json (frames_total, frames_used,
     carve_seconds, frames_per_second of the carving alone, voxel_size, mode, device, ...).
     On an OASIS folder the published grid (origin, extent) and parameters are used.
@@ -58,13 +58,19 @@ def acoustic(
     from sonar_mast3r.acoustic.carve import CarveConfig
     from sonar_mast3r.acoustic.mesh import MESH_FORMATS, export_mesh, grid_to_mesh
     from sonar_mast3r.errors import ConfigError, DatasetError
-    from sonar_mast3r.io.atomic import write_json
+    from sonar_mast3r.io.atomic import check_output_dir, write_json
     from sonar_mast3r.io.loader import detect_layout, load_dataset
+    from sonar_mast3r.runtime import resolve_device
 
     if mode is not None and mode not in ("exact", "reference"):
         raise ConfigError(f"--mode must be 'exact' or 'reference', got {mode!r}")
     if mesh_format not in MESH_FORMATS:
         raise ConfigError(f"--mesh-format must be one of {MESH_FORMATS}, got {mesh_format!r}")
+    # everything that can fail on the options fails before the (long) read
+    check_output_dir(out)
+    file_cfg = CarveConfig.from_yaml(config) if config is not None else None
+    if device is not None:
+        resolve_device(device)
     layout = detect_layout(dataset)
     kwargs: dict[str, Any] = {}
     if layout == "oasis":
@@ -75,8 +81,8 @@ def acoustic(
     if ds.acoustic is None or not ds.acoustic.frames:
         raise DatasetError(dataset, "the dataset has no acoustic pass (sonar frames) to carve")
     overrides: dict[str, Any] = {}
-    if config is not None:  # file values override the dataset's published parameters
-        overrides.update(CarveConfig.from_yaml(config).model_dump(exclude_unset=True))
+    if file_cfg is not None:  # file values override the dataset's published parameters
+        overrides.update(file_cfg.model_dump(exclude_unset=True))
     for key, value in (("mode", mode), ("device", device), ("voxel_size", voxel_size)):
         if value is not None:
             overrides[key] = value
@@ -117,18 +123,19 @@ def render_depth_cmd(
     """Render the acoustic depth image at every camera pose of DATASET.
 
     Reads the optical pass (camera model + poses) of DATASET and ACOUSTIC/occupancy.npz.
-    Writes, per camera frame k, OUT/depth_<k>.png (16-bit, millimetres along the ray, or z
-    with --z-depth; 0 = no surface) and OUT/depth_<k>_color.png (false colour, black = no
+    Writes, per camera frame K, OUT/depth_K.png (16-bit, millimetres along the ray, or z
+    with --z-depth; 0 = no surface) and OUT/depth_K_color.png (false colour, black = no
     surface), plus OUT/depth_stats.json (valid fraction and depth range per frame).
     """
     import numpy as np
 
     from sonar_mast3r.acoustic.render import DepthRenderer
     from sonar_mast3r.errors import DatasetError
-    from sonar_mast3r.io.atomic import write_json
+    from sonar_mast3r.io.atomic import check_output_dir, write_json
     from sonar_mast3r.io.grid import OccupancyGrid
     from sonar_mast3r.io.loader import detect_layout, load_dataset
 
+    check_output_dir(out)
     grid = OccupancyGrid.load(acoustic_dir)
     kwargs = {"max_frames": 1} if detect_layout(dataset) == "oasis" else {}  # sonar not needed
     ds = load_dataset(dataset, progress=True, **kwargs)

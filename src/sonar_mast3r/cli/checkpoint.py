@@ -84,6 +84,8 @@ def register(app: typer.Typer) -> None:
         )
         from sonar_mast3r.models.mast3r.model import Mast3rNet, resolve_config
 
+        if not timeout > 0:
+            raise ConfigError(f"--timeout must be a positive number of seconds, got {timeout}")
         err = Console(stderr=True)
         err.print(LICENCE_TEXT, highlight=False, soft_wrap=True)
         if not accept_licence:

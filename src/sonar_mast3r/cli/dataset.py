@@ -117,8 +117,9 @@ def convert(
     from rich.console import Console
 
     from sonar_mast3r.io.loader import detect_layout, load_dataset
-    from sonar_mast3r.io.native import write_native
+    from sonar_mast3r.io.native import check_target, write_native
 
+    check_target(out, overwrite)  # before the read, not after it
     layout = detect_layout(dataset)
     kwargs: dict[str, Any] = {}
     if max_frames is not None and layout in ("oasis", "native"):

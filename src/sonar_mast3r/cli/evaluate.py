@@ -58,11 +58,14 @@ def print_size_table(res, console=None) -> None:
         else:
             t.add_row(r.name, "ND", f"{r.truth:.3f}", "", "")
     console.print(t)
-    console.print(
-        f"mean |error| [bold]{res.mean_size_error_pct:.1f}%[/] "
-        f"({len(res.sizes.detected)}/{len(res.sizes.rows)} detected), "
-        f"scale bias [bold]{res.scale_bias_pct:+.1f}%[/]"
-    )
+    if not res.sizes.detected:
+        console.print(f"no object detected (0/{len(res.sizes.rows)})")
+    else:
+        console.print(
+            f"mean |error| [bold]{res.mean_size_error_pct:.1f}%[/] "
+            f"({len(res.sizes.detected)}/{len(res.sizes.rows)} detected), "
+            f"scale bias [bold]{res.scale_bias_pct:+.1f}%[/]"
+        )
     if res.scene is not None:
         console.print(
             f"Chamfer-L1 {1000 * res.scene.chamfer_l1:.1f} mm, accuracy "
@@ -100,9 +103,13 @@ def evaluate(
     from sonar_mast3r.eval.report import write_report
     from sonar_mast3r.eval.rundir import load_run
     from sonar_mast3r.io import load_dataset
+    from sonar_mast3r.io.atomic import check_output_dir
 
     if align not in ("auto", "none", "sim3"):
         raise ConfigError(f"--align must be auto, none or sim3, not {align!r}")
+    if not spacing > 0:
+        raise ConfigError(f"--spacing must be a positive length in metres, got {spacing}")
+    out = check_output_dir(out or run_dir)
     console = Console()
     run = load_run(run_dir)
     with console.status("loading dataset and sampling the ground-truth surface"):
@@ -110,7 +117,6 @@ def evaluate(
         prepared = PreparedGroundTruth.from_dataset(ds, EvalConfig(surface_spacing=spacing))
     with console.status("scoring"):
         res = evaluate_run(run, ds, prepared=prepared, alignment=None if align == "auto" else align)
-    out = out or run_dir
     out.mkdir(parents=True, exist_ok=True)
     res.write(out / "metrics.json")
     print_size_table(res, console)
@@ -133,7 +139,7 @@ def benchmark_turbidity(
     seed: list[int] = typer.Option(
         [0],
         help="Simulator seed; repeat it (--seed 0 --seed 1 --seed 2) for one benchmark per "
-        "seed in DIR/seed-<S>/ and a summary over them in DIR/summary.md.",
+        "seed in DIR/seed-S/ and a summary over them in DIR/summary.md.",
     ),
     presets: str = typer.Option("ABCDEFGH", help="Turbidity presets to run (letters A..H)."),
     methods: str = typer.Option(
@@ -160,9 +166,10 @@ def benchmark_turbidity(
 
     if backend not in ("stereo", "mast3r"):
         raise ConfigError(f"--backend must be stereo or mast3r, not {backend!r}")
-    bad = set(presets.upper()) - set("ABCDEFGH")
-    if bad:
-        raise ConfigError(f"--presets: unknown letters {sorted(bad)} (use A..H)")
+    letters = tuple(dict.fromkeys(presets.upper()))  # each once, in the order given
+    bad = set(letters) - set("ABCDEFGH")
+    if bad or not letters:
+        raise ConfigError(f"--presets: unknown letters {sorted(bad) or repr(presets)} (use A..H)")
     chosen = tuple(m.strip() for m in methods.split(",") if m.strip())
     unknown = [m for m in chosen if m not in METHODS]
     if unknown or not chosen:
@@ -175,7 +182,7 @@ def benchmark_turbidity(
         stereo_config=stereo_config,
         fusion_preset=config,
         seed=seed[0],
-        presets=tuple(presets.upper()),
+        presets=letters,
         methods=chosen,
         quick=quick,
         device=device,
@@ -199,7 +206,7 @@ def demo(
         help="Stereo backend YAML or preset (stereo, stereo_fast, stereo_turbid; default: stereo).",
     ),
     config: str | None = typer.Option(None, "--config", help=_FUSION_CONFIG_HELP),
-    ntu: float = typer.Option(2.61, help="Turbidity of the simulated water (preset C)."),
+    ntu: float = typer.Option(2.61, min=0.0, help="Turbidity of the simulated water (preset C)."),
     seed: int = typer.Option(0, help="Simulator seed."),
     device: str = typer.Option("auto", help="cpu, cuda or auto."),
     reuse_dataset: bool = typer.Option(

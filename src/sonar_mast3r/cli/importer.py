@@ -7,7 +7,7 @@ from pathlib import Path
 
 import typer
 
-from sonar_mast3r.errors import ConfigError, DatasetError, RecordingError
+from sonar_mast3r.errors import ConfigError, RecordingError
 
 
 def register(app: typer.Typer) -> None:
@@ -97,8 +97,9 @@ def import_recording(
         return
     if out is None:
         raise RecordingError("--out DATASET is required (or use --list to inspect SOURCE)")
-    if out.exists() and not overwrite:  # fail before a long read, not after it
-        raise DatasetError(out, "already exists (pass --overwrite to replace it)")
+    from sonar_mast3r.io.native import check_target, write_native
+
+    check_target(out, overwrite)  # fail before a long read, not after it
     from sonar_mast3r.io.sync import SyncConfig
 
     if elevation_aperture is not None and not 0.0 < elevation_aperture < 180.0:
@@ -159,8 +160,6 @@ def import_recording(
             dataset = read_recording(source, cfg, progress=True)
     for w in caught:
         console.print(f"[yellow]warning:[/] {w.message}", highlight=False)
-    from sonar_mast3r.io.native import write_native
-
     write_native(
         dataset, out, overwrite=overwrite, image_format="jpg" if jpg else "png", progress=True
     )

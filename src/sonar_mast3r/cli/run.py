@@ -87,9 +87,11 @@ def execute(
     from sonar_mast3r.fusion.config import load_fusion_config
     from sonar_mast3r.fusion.outputs import write_outputs
     from sonar_mast3r.fusion.pipeline import GridDepth, run_offline, run_realtime
+    from sonar_mast3r.io.atomic import check_output_dir
     from sonar_mast3r.io.loader import load_dataset
     from sonar_mast3r.runtime import resolve_device
 
+    check_output_dir(out)
     dev = str(resolve_device(device))
     # Confidence scales differ per backend, so does the calibrated preset (docs/fusion.md).
     cfg = load_fusion_config(config or ("fusion_stereo" if backend == "stereo" else "fusion"))

@@ -39,15 +39,27 @@ def simulate(
         None, "--preset", help="Paper turbidity preset A..H (0.5 .. 12.39 NTU), or 'all'."
     ),
     ntu: float | None = typer.Option(None, "--ntu", min=0.0, help="Any turbidity in NTU."),
-    seed: int = typer.Option(0, "--seed", help="Random seed: same seed, same bytes."),
+    seed: int | None = typer.Option(
+        None, "--seed", help="Random seed: same seed, same bytes (default: the config's, 0)."
+    ),
     camera_frames: int | None = typer.Option(
-        None, "--camera-frames", min=0, help="Camera frames (default: the tour at 10 Hz)."
+        None,
+        "--camera-frames",
+        min=0,
+        help="Camera frames (default: the config's; the whole tour at 10 Hz).",
     ),
     sonar_frames: int | None = typer.Option(
-        None, "--sonar-frames", min=0, help="Sonar pings (default: the 20 s sweep at 10 Hz)."
+        None,
+        "--sonar-frames",
+        min=0,
+        help="Sonar pings (default: the config's; the 20 s sweep at 10 Hz).",
     ),
-    resolution: str = typer.Option("512x384", "--resolution", help="Camera image WxH."),
-    layout: str = typer.Option("default", "--layout", help="Object layout: default | random."),
+    resolution: str | None = typer.Option(
+        None, "--resolution", help="Camera image WxH (default: the config's, 512x384)."
+    ),
+    layout: str | None = typer.Option(
+        None, "--layout", help="Object layout: default | random (default: the config's)."
+    ),
     config: str | None = typer.Option(
         None, "--config", help="Simulator YAML (a file, or a packaged name: default, tiny)."
     ),
@@ -74,17 +86,14 @@ def simulate(
 
     if (preset is None) == (ntu is None):
         raise ConfigError("give exactly one of --preset A..H (or 'all') and --ntu X")
-    if layout not in ("default", "random"):
+    if layout not in (None, "default", "random"):
         raise ConfigError(f"--layout must be 'default' or 'random', got {layout!r}")
-    w, h = _parse_resolution(resolution)
-    updates: dict = {
-        "seed": seed,
-        "camera.width": w,
-        "camera.height": h,
-        "scene.layout": layout,
-        "camera_frames": camera_frames,
-        "sonar_frames": sonar_frames,
-    }
+    # only what was given overrides the --config file
+    given = {"seed": seed, "scene.layout": layout}
+    given |= {"camera_frames": camera_frames, "sonar_frames": sonar_frames}
+    updates: dict = {k: v for k, v in given.items() if v is not None}
+    if resolution is not None:
+        updates["camera.width"], updates["camera.height"] = _parse_resolution(resolution)
     for item in set_:
         if "=" not in item:
             raise ConfigError(f"--set expects key=value, got {item!r}")
@@ -97,6 +106,10 @@ def simulate(
     cfg = load_config(config, **updates)
     console = Console(stderr=True)
     if sweep:
+        if (out / "meta.json").is_file():
+            raise ConfigError(
+                f"{out} is a dataset: --preset all writes OUT/A .. OUT/H, give a new folder"
+            )
         result = simulate_turbidity_sweep(
             cfg, dict(PRESET_NTU), out, overwrite=overwrite, progress=True
         )
@@ -108,6 +121,6 @@ def simulate(
     n_c = len(ds.optical.frames) if ds.optical else 0
     console.print(
         f"wrote {ds.root}: {n_s} sonar pings, {n_c} camera frames, "
-        f"{level_name(cfg.water.ntu)} = {cfg.water.ntu:g} NTU, seed {seed}; "
+        f"{level_name(cfg.water.ntu)} = {cfg.water.ntu:g} NTU, seed {cfg.seed}; "
         f"contact sheet {Path(ds.root) / 'contact_sheet.png'}"
     )

@@ -160,8 +160,8 @@ def run_turbidity_benchmark(cfg: BenchmarkConfig, out: str | Path) -> list[Row]:
     check_stereo_config(cfg.backend, cfg.stereo_config)
     fusion_preset = cfg.fusion_preset or default_fusion_preset(cfg.backend)
     check_fusion_config(fusion_preset)
+    device = resolve_device(cfg.device)  # a bad device fails before anything is written
     out.mkdir(parents=True, exist_ok=True)
-    device = resolve_device(cfg.device)
     if cfg.quick:
         base = sim_config(DemoConfig(seed=cfg.seed))
     else:

@@ -212,8 +212,8 @@ def run_demo(cfg: DemoConfig, out: str | Path) -> dict:
     backend, ckpt = resolve_backend(cfg.backend, cfg.checkpoint)
     check_stereo_config(backend, cfg.stereo_config)
     check_fusion_config(cfg.fusion_preset or default_fusion_preset(backend))
+    device = resolve_device(cfg.device)  # a bad device fails before anything is written
     out.mkdir(parents=True, exist_ok=True)
-    device = resolve_device(cfg.device)
     times: dict[str, float] = {}
     t_all = time.perf_counter()
 

@@ -12,7 +12,7 @@ from __future__ import annotations
 import datetime as _dt
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Literal
+from typing import Annotated, Any, Literal
 
 import numpy as np
 from pydantic import BaseModel, Field
@@ -59,20 +59,26 @@ IcpMode = Literal["symmetric", "one-sided", "rigid"]
 class EvalConfig(BaseModel):
     """How a reconstruction is scored (spec-simulator §7.3)."""
 
-    thresholds: tuple[float, ...] = Field(DEFAULT_THRESHOLDS, description="F-score τ [m]")
+    thresholds: tuple[Annotated[float, Field(gt=0.0)], ...] = Field(
+        DEFAULT_THRESHOLDS, min_length=1, description="F-score τ [m]"
+    )
     surface_spacing: float = Field(
-        0.0015, description="GT surface sample spacing [m] (spec: 1 mm; 1.5 mm keeps 2 CPUs fast)"
+        0.0015,
+        gt=0.0,
+        description="GT surface sample spacing [m] (spec: 1 mm; 1.5 mm keeps 2 CPUs fast)",
     )
     roi_lo: tuple[float, float, float] | None = Field(WORKSPACE_LO, description="ROI min [m]")
     roi_hi: tuple[float, float, float] | None = Field(WORKSPACE_HI, description="ROI max [m]")
     object_margin: float = Field(
-        0.02, description="GT samples within this of an object box count as 'objects' [m]"
+        0.02, ge=0.0, description="GT samples within this of an object box count as 'objects' [m]"
     )
-    max_points: int = Field(400_000, description="reconstruction subsample for distances")
+    max_points: int = Field(400_000, gt=0, description="reconstruction subsample for distances")
     objects: ObjectSizeConfig = Field(default_factory=ObjectSizeConfig)
-    icp_iters: int = Field(20, description="ICP iterations (alignment='sim3')")
-    icp_points: int = Field(20_000, description="points subsampled for the similarity ICP")
-    icp_trim: float = Field(0.8, description="fraction of nearest pairs kept per ICP step")
+    icp_iters: int = Field(20, ge=0, description="ICP iterations (alignment='sim3')")
+    icp_points: int = Field(20_000, gt=0, description="points subsampled for the similarity ICP")
+    icp_trim: float = Field(
+        0.8, gt=0.0, le=1.0, description="fraction of nearest pairs kept per ICP step"
+    )
     icp: IcpMode = Field(
         "symmetric",
         description="how the ICP refines the alignment (see similarity_icp): 'symmetric' "
@@ -80,7 +86,7 @@ class EvalConfig(BaseModel):
         "'rigid' (the keyframe trajectory's scale kept)",
     )
     icp_gt_points: int = Field(
-        100_000, description="GT samples subsampled for the symmetric ICP's GT side"
+        100_000, gt=0, description="GT samples subsampled for the symmetric ICP's GT side"
     )
     seed: int = 0
 
@@ -400,11 +406,13 @@ def evaluate_run(
     """Evaluate a loaded run directory against ``dataset``'s ground truth.
 
     ``method`` and ``alignment`` default to what ``run.json`` says (``"method"``,
-    ``"metric": false`` -> sim3 alignment), else ``"sonar-mast3r"`` / ``"none"``.
+    ``"metric": false`` -> sim3 alignment), else ``"sonar-mast3r"`` (``"acoustic grid"`` for
+    a folder with only ``occupancy.npz``) / ``"none"``.
     """
     prepared = prepared or PreparedGroundTruth.from_dataset(dataset, config)
     info = run.run_info or {}
-    method = method or str(info.get("method", "sonar-mast3r"))
+    grid_only = run.points is None and run.grid is not None and not info
+    method = method or str(info.get("method", "acoustic grid" if grid_only else "sonar-mast3r"))
     if alignment is None:
         alignment = "sim3" if info.get("metric") is False else "none"
     est = None

@@ -45,14 +45,20 @@ from sonar_mast3r.io.dataset import FloorHeightfield, ObjectTruth
 class ObjectSizeConfig(BaseModel):
     """How object sizes are measured (spec-simulator §7.3 defaults)."""
 
-    margin: float = Field(0.05, description="OBB inflation on every side [m]")
+    margin: float = Field(0.05, ge=0.0, description="OBB inflation on every side [m]")
     floor_z: float = Field(0.0, description="world height of the nominal floor [m]")
-    floor_clearance: float = Field(0.01, description="points below floor_z + this are floor [m]")
-    outlier_radius: float = Field(0.01, description="radius of the outlier filter [m]")
-    outlier_min_neighbors: int = Field(4, description="neighbours (incl. itself) to keep a point")
-    trim: float = Field(0.0025, description="quantile trimmed at each end of an extent")
-    min_points: int = Field(30, description="fewer points than this = not detected")
-    slice_width: float = Field(0.02, description="slice length along a cylinder's axis [m]")
+    floor_clearance: float = Field(
+        0.01, ge=0.0, description="points below floor_z + this are floor [m]"
+    )
+    outlier_radius: float = Field(0.01, gt=0.0, description="radius of the outlier filter [m]")
+    outlier_min_neighbors: int = Field(
+        4, ge=1, description="neighbours (incl. itself) to keep a point"
+    )
+    trim: float = Field(
+        0.0025, ge=0.0, lt=0.5, description="quantile trimmed at each end of an extent"
+    )
+    min_points: int = Field(30, ge=2, description="fewer points than this = not detected")
+    slice_width: float = Field(0.02, gt=0.0, description="slice length along a cylinder's axis [m]")
     floor_noise_k: float = Field(
         3.0, ge=0.0, description="clearance = mu + k sigma of the map's floor noise (0: fixed)"
     )

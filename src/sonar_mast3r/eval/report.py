@@ -235,7 +235,9 @@ def size_table_markdown(table: SizeTable) -> str:
 def summary_markdown(res: EvalResult) -> str:
     """Surface / occupancy / trajectory summary tables of one evaluation."""
     out = []
-    if not res.produced:
+    if not res.produced and res.occupancy_surface is not None:
+        out.append("**No point reconstruction** (an occupancy grid only: see its IoU below).\n")
+    elif not res.produced:
         out.append("**No reconstruction was produced.**\n")
     if res.alignment.get("kind") == "sim3":
         how = {

@@ -15,7 +15,7 @@ from typing import TYPE_CHECKING, Any, Literal
 import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
-from sonar_mast3r.errors import ConfigError
+from sonar_mast3r.errors import ConfigError, validation_problems
 from sonar_mast3r.fusion.refine import DepthRefineConfig
 from sonar_mast3r.optical.rectify import RectifyConfig
 
@@ -318,5 +318,4 @@ def load_fusion_config(path: str | Path | None = None, **overrides: Any) -> Fusi
     try:
         return FusionConfig.model_validate(data)
     except ValidationError as exc:
-        msgs = "; ".join(f"{'.'.join(str(x) for x in e['loc'])}: {e['msg']}" for e in exc.errors())
-        raise ConfigError(f"{p}: invalid fusion config: {msgs}") from None
+        raise ConfigError(f"{p}: invalid fusion config: {validation_problems(exc)}") from None

@@ -16,6 +16,8 @@ from typing import IO, Any
 
 import numpy as np
 
+from sonar_mast3r.errors import ConfigError
+
 
 @contextlib.contextmanager
 def atomic_open(path: str | Path, mode: str = "wb") -> Iterator[IO[Any]]:
@@ -70,3 +72,14 @@ def _json_default(obj: Any) -> Any:
     if isinstance(obj, Path):
         return str(obj)
     raise TypeError(f"not JSON serialisable: {type(obj).__name__}")
+
+
+def check_output_dir(path: str | Path) -> Path:
+    """``path`` if outputs can go into it (a folder, or nothing yet), else a ConfigError.
+
+    Commands call it before their work, so that an ``--out`` naming a file fails at once.
+    """
+    p = Path(path)
+    if p.exists() and not p.is_dir():
+        raise ConfigError(f"--out {p}: exists and is not a folder (give a folder for the outputs)")
+    return p

@@ -44,7 +44,7 @@ from typing import Annotated, Any, Literal
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
-from sonar_mast3r.errors import ConfigError, DatasetError
+from sonar_mast3r.errors import ConfigError, DatasetError, validation_problems
 from sonar_mast3r.io.atomic import _json_default
 from sonar_mast3r.io.camera import CameraFrame, CameraModel, FisheyeCamera, PinholeCamera
 from sonar_mast3r.io.dataset import (
@@ -249,13 +249,9 @@ def write_native(
         ``path`` as a :class:`Path`. Raises :class:`DatasetError` (or :class:`PoseError`) for
         invalid input or an existing target without ``overwrite``.
     """
-    target = Path(path)
+    target = check_target(path, overwrite)
     if image_format not in ("png", "jpg"):
         raise DatasetError(target, f"image_format must be 'png' or 'jpg', got {image_format!r}")
-    if target.exists() and not overwrite:
-        raise DatasetError(target, "already exists (pass overwrite=True to replace it)")
-    if target.exists() and not (target / META_FILE).is_file() and not _is_empty_dir(target):
-        raise DatasetError(target, "exists and is not a native dataset; refusing to replace it")
     target.parent.mkdir(parents=True, exist_ok=True)
 
     meta: dict[str, Any] = {
@@ -296,6 +292,21 @@ def write_native(
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise
+    return target
+
+
+def check_target(path: str | Path, overwrite: bool) -> Path:
+    """``path`` if :func:`write_native` may write a dataset there, else a :class:`DatasetError`.
+
+    Commands call it before their long work (reading, simulating), not only when writing.
+    """
+    target = Path(path)
+    if target.exists() and not overwrite:
+        raise DatasetError(
+            target, "already exists (pass --overwrite, or overwrite=True, to replace it)"
+        )
+    if target.exists() and not (target / META_FILE).is_file() and not _is_empty_dir(target):
+        raise DatasetError(target, "exists and is not a native dataset; refusing to replace it")
     return target
 
 
@@ -624,7 +635,7 @@ def read_meta(path: str | Path) -> DatasetMeta:
     try:
         return DatasetMeta.model_validate(raw)
     except ValidationError as exc:
-        raise DatasetError(mfile, f"invalid metadata: {_pydantic_problems(exc)}") from None
+        raise DatasetError(mfile, f"invalid metadata: {validation_problems(exc)}") from None
 
 
 def read_native(
@@ -821,7 +832,7 @@ def _read_objects(root: Path, path: Path) -> list[ObjectTruth]:
     except (json.JSONDecodeError, UnicodeDecodeError) as exc:
         raise DatasetError(path, f"not valid JSON: {exc}") from None
     except ValidationError as exc:
-        raise DatasetError(path, f"invalid objects file: {_pydantic_problems(exc)}") from None
+        raise DatasetError(path, f"invalid objects file: {validation_problems(exc)}") from None
     out = []
     for o in spec.objects:
         obj = ObjectTruth(
@@ -916,13 +927,7 @@ def _check_meta(model: type[BaseModel], meta: dict[str, Any], target: Path, what
     try:
         model.model_validate(meta)
     except ValidationError as exc:
-        raise DatasetError(target, f"invalid {what}: {_pydantic_problems(exc)}") from None
-
-
-def _pydantic_problems(exc: ValidationError) -> str:
-    return "; ".join(
-        f"{'.'.join(str(p) for p in e['loc']) or '<root>'}: {e['msg']}" for e in exc.errors()
-    )
+        raise DatasetError(target, f"invalid {what}: {validation_problems(exc)}") from None
 
 
 def _umask() -> int:

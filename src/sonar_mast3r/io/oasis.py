@@ -37,7 +37,7 @@ from typing import Annotated, Any
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
-from sonar_mast3r.errors import ConfigError, DatasetError
+from sonar_mast3r.errors import ConfigError, DatasetError, validation_problems
 from sonar_mast3r.io.camera import CameraFrame, PinholeCamera
 from sonar_mast3r.io.dataset import AcousticPass, Calibration, Dataset, OpticalPass
 from sonar_mast3r.io.images import parallel_map, read_gray, read_rgb
@@ -175,10 +175,7 @@ def load_sidecar(path: str | Path | None) -> OasisSidecar:
     try:
         return OasisSidecar.model_validate(raw)
     except ValidationError as exc:
-        problems = "; ".join(
-            f"{'.'.join(str(p) for p in e['loc']) or '<root>'}: {e['msg']}" for e in exc.errors()
-        )
-        raise ConfigError(f"{path}: invalid OASIS sidecar: {problems}") from None
+        raise ConfigError(f"{path}: invalid OASIS sidecar: {validation_problems(exc)}") from None
 
 
 def is_oasis_folder(path: str | Path) -> bool:

@@ -47,7 +47,7 @@ from pydantic import (
     model_validator,
 )
 
-from sonar_mast3r.errors import ConfigError
+from sonar_mast3r.errors import ConfigError, validation_problems
 from sonar_mast3r.models.base import EncodedImage, PairPrediction, PointmapModel
 from sonar_mast3r.runtime import resolve_device
 
@@ -180,7 +180,7 @@ def load_stereo_config(path: str | Path | None = None) -> StereoConfig:
     try:
         return StereoConfig.model_validate(data)
     except ValidationError as exc:
-        raise ConfigError(f"{path}: invalid stereo config: {exc}") from exc
+        raise ConfigError(f"{path}: invalid stereo config: {validation_problems(exc)}") from None
 
 
 def default_config_path() -> Path:

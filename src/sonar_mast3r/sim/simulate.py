@@ -309,6 +309,13 @@ class Simulator:
         """
         names = list(levels)
         ntus = [float(levels[n]) for n in names]
+        targets = {}
+        if out is not None:
+            from sonar_mast3r.io.native import check_target
+
+            for n in names:  # before the rendering, not after it
+                t = Path(out[n]) if isinstance(out, Mapping) else Path(out) / n
+                targets[n] = check_target(t, overwrite)
         acoustic = self.acoustic_pass(progress) if self.n_sonar() > 0 else None
         optical = self.optical_passes(ntus, progress) if self.n_camera() > 0 else [None] * len(ntus)
         ex = self.extrinsics
@@ -332,7 +339,7 @@ class Simulator:
                     metadata=self.metadata(ntu, preset),
                 )
                 if out is not None:
-                    target = Path(out[name]) if isinstance(out, Mapping) else Path(out) / name
+                    target = targets[name]
                     _write(ds, target, overwrite, progress)
                     if contact_sheet:
                         from sonar_mast3r.sim.contact import write_contact_sheet

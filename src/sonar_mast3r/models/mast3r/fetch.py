@@ -17,7 +17,7 @@ The MASt3R weights (c) NAVER Corp. / NAVER LABS Europe are distributed under the
 Creative Commons Attribution-NonCommercial-ShareAlike 4.0 licence (CC BY-NC-SA 4.0):
 non-commercial use only, attribution required, derivatives under the same licence. The
 datasets the model was trained on carry licences of their own. Full terms: {LICENCE_URL}
-sonar-mast3r itself (Apache-2.0) contains no MASt3R code or weights; by downloading you
+sonar-mast3r itself (MIT licence) contains no MASt3R code or weights; by downloading you
 accept the licence of the weights for your use."""
 
 _CHUNK = 1 << 20
