@@ -244,6 +244,18 @@ def test_cli_errors_are_typed(on_disk, tmp_path) -> None:
     args = ["run", str(ds_path), "--acoustic", str(grid_dir), "--out", str(afile)]
     r = CliRunner().invoke(build_app(), args)
     assert isinstance(r.exception, ConfigError) and "not a folder" in str(r.exception)
+    # so does a --viz that cannot be recorded, with nothing written
+    for viz, match in [
+        ("rrd:", "must be"),
+        ("rrd: ", "must be"),
+        ("foo", "must be"),
+        (f"rrd:{tmp_path}", "is a folder"),
+    ]:
+        out = tmp_path / "v"
+        args = ["run", str(ds_path), "--acoustic", str(grid_dir), "--out", str(out), "--viz", viz]
+        r = CliRunner().invoke(build_app(), args)
+        assert isinstance(r.exception, ConfigError) and match in str(r.exception), viz
+        assert not out.exists()
 
 
 def test_cli_falls_back_to_the_acoustic_model_when_optics_fail(on_disk, tmp_path, monkeypatch):

@@ -76,6 +76,8 @@ def test_backend_rejects_bad_dtype_and_inputs(fx):
         Mast3rBackend(model, dtype="int8")
     with pytest.raises(DeviceError):
         Mast3rBackend(model, device="cpu", dtype="fp16")
+    with pytest.raises(DeviceError):  # before the (missing) weights are read
+        Mast3rBackend.from_checkpoint("/no/such/weights.pth", device="cpu", dtype="fp16")
     be = Mast3rBackend(model)
     with pytest.raises(ValueError, match="multiple of the patch size"):
         be.encode(torch.zeros(1, 3, 40, 64))

@@ -168,6 +168,23 @@ def test_strict_check_names_missing_unexpected_and_shapes(tiny_sd, tiny_cfg):
     assert "enc_norm.weight" in msg and "extra.weight" in msg and "decoder_embed.bias" in msg
 
 
+def test_weights_that_cannot_run_are_refused(tiny_sd, tiny_cfg):
+    """Sparse, data-less, 8-bit float or non-finite weights: a CheckpointError at load."""
+    with torch.device("meta"):
+        net = Mast3rNet(Mast3rConfig.from_dict(tiny_cfg))
+    assert check_state_dict(net, tiny_sd)
+    key = "enc_norm.weight"
+    w = tiny_sd[key]
+    for bad, match in [
+        (w.to_sparse(), "sparse or meta"),
+        (torch.empty(w.shape, device="meta"), "sparse or meta"),
+        (w.to(torch.float8_e4m3fn), "another dtype"),
+        (torch.full_like(w, float("nan")), "NaN or infinite"),
+    ]:
+        with pytest.raises(CheckpointError, match=match):
+            check_state_dict(net, {**tiny_sd, key: bad})
+
+
 def test_aliases_accepted_under_either_name_but_must_agree(tiny_sd, tiny_cfg):
     with torch.device("meta"):
         net = Mast3rNet(Mast3rConfig.from_dict(tiny_cfg))

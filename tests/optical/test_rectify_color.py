@@ -37,6 +37,24 @@ def test_fisheye_rectification_preserves_rays_and_depth() -> None:
         r.image(np.zeros((100, 100, 3), np.uint8))
 
 
+@pytest.mark.parametrize("size", [(1920, 1080), (1280, 1024), (1600, 1200)])
+def test_fisheye_of_another_aspect_ratio_samples_only_the_image(size) -> None:
+    """A 16:9 (or 5:4) fisheye into the 4:3 network image: balance 0 keeps only real pixels,
+    balance 1 keeps all of the source and leaves what lies beyond it black."""
+    W0, H0 = size
+    cam = FisheyeCamera(
+        W0, H0, 0.53 * W0, 0.53 * W0, (W0 - 1) / 2, (H0 - 1) / 2, (-0.03, 0.002, 0, 0)
+    )
+    inside = Rectifier(cam, RectifyConfig(balance=0.0))
+    mx, my = inside.map_x, inside.map_y
+    assert mx.min() >= -0.5 and my.min() >= -0.5 and mx.max() <= W0 - 0.5 and my.max() <= H0 - 0.5
+    assert not inside._outside.any()
+    whole = Rectifier(cam, RectifyConfig(balance=1.0))
+    assert whole.camera.fx <= inside.camera.fx
+    out = whole.image(np.full((H0, W0, 3), 200, np.uint8))
+    assert np.all(out[whole._outside] == 0) and np.all(out[~whole._outside] == 200)
+
+
 def test_pinhole_resize_adjusts_intrinsics() -> None:
     cam = PinholeCamera(1024, 768, 800.0, 800.0, 511.5, 383.5)
     r = Rectifier(cam, RectifyConfig(width=512, height=384))

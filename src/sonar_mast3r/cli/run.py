@@ -93,6 +93,10 @@ def execute(
 
     check_output_dir(out)
     dev = str(resolve_device(device))
+    if viz:
+        from sonar_mast3r.viz.rerun import check_viz_spec
+
+        check_viz_spec(viz)  # a typo fails before the dataset is read and carved
     # Confidence scales differ per backend, so does the calibrated preset (docs/fusion.md).
     cfg = load_fusion_config(config or ("fusion_stereo" if backend == "stereo" else "fusion"))
     ds = load_dataset(dataset)

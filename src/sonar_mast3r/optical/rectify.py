@@ -66,8 +66,12 @@ class Rectifier:
                 new_size=(W, H),
                 fov_scale=self.config.fov_scale,
             )
-            # Square pixels and a centred principal point for the network image.
-            f = float(min(P[0, 0], P[1, 1]))
+            # Square pixels and a centred principal point for the network image. OpenCV scales
+            # fx and fy to the new size separately; when the aspect ratios differ (a 16:9
+            # sensor into 4:3) balance 0 needs the larger focal length (no pixel beyond the
+            # source) and balance 1 the smaller one (all of the source); in between, a blend.
+            b = self.config.balance
+            f = float((1 - b) * max(P[0, 0], P[1, 1]) + b * min(P[0, 0], P[1, 1]))
             self.camera = PinholeCamera(W, H, f, f, (W - 1) / 2, (H - 1) / 2)
             self.map_x, self.map_y = cv2.fisheye.initUndistortRectifyMap(
                 camera.K, camera.D, np.eye(3), self.camera.K, (W, H), cv2.CV_32FC1
@@ -82,6 +86,10 @@ class Rectifier:
         else:
             raise DatasetError("<camera>", f"unsupported camera model {type(camera).__name__}")
         self._downscale = max(camera.width / W, camera.height / H)
+        # output pixels whose source lies beyond the image (balance > 0): black, not smeared
+        w0, h0 = camera.width - 0.5, camera.height - 0.5
+        mx, my = self.map_x, self.map_y
+        self._outside = (mx < -0.5) | (mx > w0) | (my < -0.5) | (my > h0)
 
     def image(self, img: np.ndarray) -> np.ndarray:
         """Rectify + resize a uint8 (H0, W0, 3) image -> (height, width, 3)."""
@@ -95,9 +103,11 @@ class Rectifier:
         if self._downscale > 1.5:  # pre-blur against aliasing when shrinking a lot
             k = int(2 * round(self._downscale / 2) + 1)
             src = cv2.GaussianBlur(img, (k, k), 0.5 * self._downscale)
-        return cv2.remap(
+        out = cv2.remap(
             src, self.map_x, self.map_y, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE
         )
+        out[self._outside] = 0
+        return out
 
     def depth(self, depth: np.ndarray) -> np.ndarray:
         """Resample a ray-length depth map (nearest; NaN stays NaN) to the pinhole grid.

@@ -21,6 +21,20 @@ MAX_MATCH_LINES = 300
 MAX_MAP_POINTS = 400_000
 
 
+def check_viz_spec(spec: str) -> Path | None:
+    """The ``.rrd`` path of ``"rrd:FILE"``, None for ``"rerun"``; a ConfigError for anything
+    else (an empty name, a folder), before any work is done."""
+    if spec == "rerun":
+        return None
+    name = spec[4:].strip() if spec.startswith("rrd:") else ""
+    if not name:
+        raise ConfigError(f"--viz must be 'rerun' or 'rrd:FILE', got {spec!r}")
+    path = Path(name)
+    if path.is_dir():
+        raise ConfigError(f"--viz {spec}: {path} is a folder; name the .rrd file to write")
+    return path
+
+
 class RerunObserver:
     """A :class:`~sonar_mast3r.fusion.pipeline.PipelineObserver` logging to one rerun recording."""
 
@@ -32,17 +46,21 @@ class RerunObserver:
     @classmethod
     def from_spec(cls, spec: str, grid: Any = None) -> RerunObserver:
         """``"rerun"`` (live viewer) or ``"rrd:FILE"`` (headless recording)."""
-        import rerun as rr
-
+        path = check_viz_spec(spec)
+        try:
+            import rerun as rr
+        except ImportError:
+            raise ConfigError("--viz needs rerun-sdk: pip install rerun-sdk") from None
         rec = rr.RecordingStream("sonar-mast3r")
-        if spec == "rerun":
-            rec.spawn()
-        elif spec.startswith("rrd:") and len(spec) > 4:
-            path = Path(spec[4:])
-            path.parent.mkdir(parents=True, exist_ok=True)
-            rec.save(str(path))
-        else:
-            raise ConfigError(f"--viz must be 'rerun' or 'rrd:FILE', got {spec!r}")
+        try:
+            if path is None:
+                rec.spawn()
+            else:
+                path.parent.mkdir(parents=True, exist_ok=True)
+                rec.save(str(path))
+        except (OSError, RuntimeError) as exc:
+            where = "the viewer" if path is None else str(path)
+            raise ConfigError(f"--viz {spec}: cannot open {where}: {exc}") from None
         rec.log("world", rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
         return cls(rec, grid)
 

@@ -42,6 +42,14 @@ def parse_dtype(dtype: str | torch.dtype) -> torch.dtype:
         raise ConfigError(f"unknown dtype {dtype!r} (fp32, bf16, fp16)") from None
 
 
+def compute_dtype(dtype: str | torch.dtype, device: torch.device) -> torch.dtype:
+    """:func:`parse_dtype`, and a DeviceError for fp16 off CUDA (CPU autocast lacks it)."""
+    dt = parse_dtype(dtype)
+    if dt == torch.float16 and device.type != "cuda":
+        raise DeviceError("fp16 autocast needs CUDA; use bf16 or fp32 on the CPU")
+    return dt
+
+
 class Mast3rBackend(PointmapModel):
     """Pointmap backend running our MASt3R network.
 
@@ -66,9 +74,7 @@ class Mast3rBackend(PointmapModel):
     ) -> None:
         dev = resolve_device(device) if device is not None else next(model.parameters()).device
         super().__init__(dev)
-        self.dtype = parse_dtype(dtype)
-        if self.dtype == torch.float16 and dev.type != "cuda":
-            raise DeviceError("fp16 autocast needs CUDA; use bf16 or fp32 on the CPU")
+        self.dtype = compute_dtype(dtype, dev)
         self.model = model.to(dev).eval().requires_grad_(False)
         self.model.use_channels_last(dev.type == "cpu" if channels_last is None else channels_last)
         self.desc_dim = model.config.desc_dim
@@ -83,6 +89,7 @@ class Mast3rBackend(PointmapModel):
     ) -> Mast3rBackend:
         """Load weights (see :func:`load_model`) and wrap them."""
         dev = resolve_device(device)
+        compute_dtype(dtype, dev)  # before reading gigabytes of weights
         return cls(load_model(weights_path, config=config, device=dev), dev, dtype)
 
     @contextlib.contextmanager

@@ -203,10 +203,22 @@ def check_state_dict(
             f"{source} does not match the MASt3R architecture ({'; '.join(parts)}). Is it the "
             "right checkpoint, and does the config describe it?"
         )
-    nonfloat = [k for k, v in out.items() if not v.is_floating_point()]
+    nonfloat = [k for k, v in out.items() if v.dtype not in _WEIGHT_DTYPES]
     if nonfloat:
-        raise CheckpointError(f"{source}: non-floating-point weights: {_abbrev(nonfloat)}")
+        raise CheckpointError(
+            f"{source}: weights of another dtype than float16/bfloat16/float32/float64: "
+            f"{_abbrev(nonfloat)}"
+        )
+    odd = [k for k, v in out.items() if v.layout != torch.strided or v.is_meta]
+    if odd:  # sparse or meta tensors would fail later, untyped
+        raise CheckpointError(f"{source}: sparse or meta (data-less) tensors: {_abbrev(odd)}")
+    bad = [k for k, v in out.items() if not bool(torch.isfinite(v).all())]
+    if bad:
+        raise CheckpointError(f"{source}: NaN or infinite weights in {_abbrev(bad)}")
     return out
+
+
+_WEIGHT_DTYPES = (torch.float16, torch.bfloat16, torch.float32, torch.float64)
 
 
 def _abbrev(items: list[str], n: int = 12) -> str:
