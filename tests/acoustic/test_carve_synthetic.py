@@ -199,6 +199,12 @@ def test_bad_image_shape_is_refused():
     ac.frames[1].image = ac.frames[1].image[:-1]
     with pytest.raises(DatasetError, match="frame 1 has shape"):
         carve(ac, CarveConfig(voxel_size=0.1))
+    ac = floor_pass(3)
+    for f in ac.frames:
+        f.image = f.image.astype(np.float32)
+    ac.frames[2].image[5, 7] = np.nan  # would blind the frame's row statistics
+    with pytest.raises(DatasetError, match="frame 2 has NaN"):
+        carve(ac, CarveConfig(voxel_size=0.1))
 
 
 def test_bad_pose_is_refused():

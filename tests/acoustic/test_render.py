@@ -264,3 +264,42 @@ def test_inside_render_returns_fresh_images():
     second = r.render(looking_down(0.7))
     assert not torch.equal(second, kept)
     assert torch.equal(first, kept)
+
+
+def test_ray_leaving_the_grid_on_a_voxel_plane_and_max_range_at_a_sample():
+    # a free tunnel along x; the camera outside, on round numbers, so the centre ray enters
+    # and leaves the grid exactly on voxel planes (it used to index beyond the padded table)
+    occ = np.ones((8, 8, 8), bool)
+    occ[:, 4, 4] = False
+    grid = OccupancyGrid(occ, np.zeros(3), 0.25)
+    cam = PinholeCamera(5, 5, 4.0, 4.0, 2.0, 2.0)
+    T = np.eye(4)
+    T[:3, :3] = [[0, 0, 1], [0, 1, 0], [-1, 0, 0]]  # camera z = world +x
+    for x0 in (-1.0, -1.1):
+        T[:3, 3] = [x0, 1.125, 1.125]
+        d = render_depth(grid, cam, T).numpy()
+        assert np.isnan(d[2, 2]) and np.isfinite(d).sum() == 24  # the tunnel, and the rest
+    # a hit exactly at max_range is kept (0.3 / 0.1 is 2.9999999999999996 in float64)
+    slab = np.zeros((10, 10, 10), bool)
+    slab[:, :, 2] = True
+    g = OccupancyGrid(slab, np.zeros(3), 0.1)
+    down = np.eye(4)
+    down[:3, :3] = np.diag([1.0, -1.0, -1.0])
+    down[:3, 3] = [0.55, 0.55, 0.55]
+    assert render_depth(g, cam, down, max_range=0.3).numpy()[2, 2] == pytest.approx(0.3)
+    assert np.isnan(render_depth(g, cam, down, max_range=0.29).numpy()[2, 2])
+    down[0, 3] = np.nan
+    with pytest.raises(ValueError, match="NaN"):
+        render_depth(g, cam, down)
+
+
+def test_far_from_the_world_origin_renders_alike():
+    """World coordinates of 10 km (a survey datum): the same depths as near the origin."""
+    grid, _ = plane_grid()
+    T = looking_down(0.62)
+    near = render_depth(grid, PINHOLE, T).numpy()
+    off = np.array([1.0e4, -2.0e4, 1.0e4])
+    far_grid = OccupancyGrid(grid.occupied, grid.origin + off, V)
+    T_far = T.copy()
+    T_far[:3, 3] += off
+    np.testing.assert_allclose(render_depth(far_grid, PINHOLE, T_far).numpy(), near, atol=1e-5)

@@ -336,6 +336,11 @@ class Carver:
                     f"sonar frame {f.index} has shape {f.image.shape}, expected {expected} "
                     f"({geometry.layout} layout)",
                 )
+            if f.image.dtype.kind == "f" and not np.isfinite(f.image).all():
+                # one NaN blinds a frame's row statistics: it would vote every voxel empty
+                raise DatasetError(
+                    "<acoustic pass>", f"sonar frame {f.index} has NaN or infinite intensities"
+                )
         used = self.select(poses)
         spec = self.grid_spec(acoustic)
         if spec.n_voxels > 400_000_000:

@@ -129,7 +129,8 @@ def tile_cones(rays: torch.Tensor, tile: int) -> tuple[torch.Tensor, torch.Tenso
     r = torch.where(bad[:, None], 0.0, r)
     axis = torch.zeros((n_tiles, 3), dtype=r.dtype, device=dev).index_add_(0, pixel_tile, r)
     norm = axis.norm(dim=1, keepdim=True)
-    axis = torch.where(norm > 0, axis / norm.clamp_min(1e-300), torch.tensor([0.0, 0.0, 1.0]))
+    up = torch.tensor([0.0, 0.0, 1.0], dtype=r.dtype, device=dev)  # same device: CUDA too
+    axis = torch.where(norm > 0, axis / norm.clamp_min(1e-300), up)
     chord = (r - axis[pixel_tile]).norm(dim=1)
     chord = torch.where(bad, torch.inf, chord)
     chord = torch.zeros(n_tiles, dtype=r.dtype, device=dev).scatter_reduce_(
@@ -252,6 +253,8 @@ class DepthRenderer:
             T = T[None]
         if T.shape[-2:] != (4, 4):
             raise ValueError(f"T_WC must be (4, 4) or (P, 4, 4), got {tuple(T.shape)}")
+        if not bool(torch.isfinite(T).all()):
+            raise ValueError("T_WC holds NaN or infinite values")
         P = T.shape[0]
         H, W = self.camera.height, self.camera.width
         n = H * W
@@ -261,7 +264,8 @@ class DepthRenderer:
             o_world = T[:, :3, 3]
             R = T[:, :3, :3].float()
             # +1: the padded tables start one voxel before the grid
-            q0 = ((o_world.float() - self.origin.float()) / self.voxel).T[:, :, None] + 1.0
+            # subtract in float64: float32 world coordinates lose the voxel far from 0
+            q0 = ((o_world - self.origin) / self.voxel).float().T[:, :, None] + 1.0
             dims = torch.as_tensor(self.shape, device=dev, dtype=torch.float32)[:, None, None]
             d_world = None
             if P == 1 and max_range is None and bool(((q0 >= 1.0) & (q0 < dims + 1.0)).all()):
@@ -351,20 +355,22 @@ class DepthRenderer:
         state = torch.empty((8, P, n), dtype=torch.float32, device=dev)
         state[0:3] = q0
         state[3:6] = d
-        k, k_end = state[6], state[7]
-        # slab test against the (unpadded) grid box [1, dims + 1] -> sample range [k, k_end]
+        k, k_stop = state[6], state[7]
+        # slab test against the (unpadded) grid box [1, dims + 1] -> samples k .. k_stop - 1.
+        # k_stop = ceil(t_exit): the first sample at or beyond the exit, still inside the
+        # one-voxel padding (floor(t_exit) + 1 would leave it on an exact plane exit).
         inv = torch.where(d.abs() < 1e-12, 1e-12, d).reciprocal_()
         a = (1.0 - q0) * inv
         b = (dims + 1.0 - q0) * inv
         torch.amax(torch.minimum(a, b), 0, out=k)
         k.clamp_min_(0.0).ceil_().clamp_min_(1.0)
-        torch.amin(torch.maximum(a, b), 0, out=k_end).floor_()
+        torch.amin(torch.maximum(a, b), 0, out=k_stop).ceil_()
         torch.maximum(k, k_cone, out=k)  # samples the cones proved free need no test
-        if max_range is not None:
-            k_end.clamp_max_(math.floor(float(max_range) / v))
+        if max_range is not None:  # the tolerance keeps a sample lying at max_range
+            k_stop.clamp_max_(math.floor(float(max_range) / v + 1e-9) + 1)
         state = state.reshape(8, N)
         t_hit = torch.full((N,), float("nan"), dtype=torch.float64, device=dev)
-        live = state[6] <= state[7]
+        live = state[6] < state[7]
         active = None  # None: all N rays, in order (the usual case with the camera in the grid)
         if not bool(live.all()):
             active = live.nonzero(as_tuple=True)[0]
@@ -372,7 +378,6 @@ class DepthRenderer:
                 return t_hit
             state = state.index_select(1, active)
         sy, sx = float(Z + 2), float((Y + 2) * (Z + 2))
-        state[7] += 1.0  # row 7 from here on: k_stop = k_end + 1
         m0 = state.shape[1]
         buf = torch.empty(m0, dtype=torch.float32, device=dev)
         flat = torch.empty_like(buf)

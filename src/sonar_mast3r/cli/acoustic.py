@@ -80,6 +80,8 @@ def acoustic(
     ds = load_dataset(dataset, progress=True, **kwargs)
     if ds.acoustic is None or not ds.acoustic.frames:
         raise DatasetError(dataset, "the dataset has no acoustic pass (sonar frames) to carve")
+    if max_frames is not None:  # the readers that cannot stop early (ROS bags) read them all
+        ds.acoustic.frames = ds.acoustic.frames[:max_frames]
     overrides: dict[str, Any] = {}
     if file_cfg is not None:  # file values override the dataset's published parameters
         overrides.update(file_cfg.model_dump(exclude_unset=True))
@@ -144,7 +146,7 @@ def render_depth_cmd(
     cam = ds.optical.camera
     if scale != 1.0:
         cam = cam.scaled(max(1, round(cam.width * scale)), max(1, round(cam.height * scale)))
-    renderer = DepthRenderer(grid, cam, device=device)
+    renderer = DepthRenderer(grid, cam, device=device or "cpu")  # the documented default
     out.mkdir(parents=True, exist_ok=True)
     records = []
     from rich.progress import track
