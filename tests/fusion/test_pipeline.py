@@ -137,6 +137,14 @@ def test_strided_acoustic_camera_sees_the_strided_pixels() -> None:
         build(ds, small_config(matching={"query_stride": 2 * max(H, W)}))
     with pytest.raises(ConfigError, match=r"acoustic_stride .* fewer than scale\.min_pixels"):
         build(ds, small_config(scale={"acoustic_stride": max(H, W)}))
+    # a backend with a patch size (MASt3R: 16) refuses a rectify size that is no multiple
+    from tests.doubles import AnalyticDepthDouble, GroundTruthPointmapDouble
+
+    cfg = small_config()  # 96x72: 72 is no multiple of 16
+    model = GroundTruthPointmapDouble(cfg.rectify.setup(ds.optical.camera).camera)
+    model.size_multiple = 16
+    with pytest.raises(ConfigError, match="needs multiples of 16"):
+        cfg.setup(model, AnalyticDepthDouble(), ds.optical.camera)
 
 
 def test_pose_needing_backend_skips_frames_without_parallax() -> None:

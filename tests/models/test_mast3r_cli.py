@@ -55,6 +55,9 @@ def test_download_unreachable_server_is_checkpoint_error(tmp_path):
     with pytest.raises(CheckpointError, match="offline"):
         download_checkpoint(tmp_path / "x.pth", url="http://127.0.0.1:9/x.pth", timeout=2)
     assert not list(tmp_path.iterdir())
+    (tmp_path / "afile").write_text("")  # a destination that cannot exist is not "offline"
+    with pytest.raises(CheckpointError, match="cannot write"):
+        download_checkpoint(tmp_path / "afile" / "x.pth", url="http://127.0.0.1:9/x.pth")
 
 
 def test_fetch_requires_licence_acceptance(app, tmp_path):

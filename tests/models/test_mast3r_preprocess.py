@@ -92,3 +92,5 @@ def test_intrinsics_follow_resize_and_crop():
 def test_bad_image_shape_rejected():
     with pytest.raises(ValueError, match="RGB"):
         prepare_image(np.zeros((4, 5, 6, 7), np.uint8))
+    with pytest.raises(ConfigError, match="less than one 16-px patch"):
+        prepare_image(np.zeros((20, 1000, 3), np.uint8))  # 512x10 after the resize

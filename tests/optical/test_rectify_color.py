@@ -76,3 +76,7 @@ def test_color_correction_equalizes_luma_only_on_outputs() -> None:
     assert lum(out).std() > 3 * lum(img).std()
     assert np.array_equal(correct_colors(img, "none"), img)
     assert correct_colors(img, "clahe").std() > img.std()
+    with pytest.raises(ValueError, match="colour mode"):
+        correct_colors(img, "bogus")
+    with pytest.raises(ValueError, match="uint8 RGB"):
+        correct_colors(img.astype(np.float32))

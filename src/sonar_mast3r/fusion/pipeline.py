@@ -249,6 +249,11 @@ class Pipeline:
             (c.cy - self._a_off) / st,
         )
         _check_strides(config, self.H, self.W, self.acoustic_camera)
+        m = model.size_multiple
+        if self.W % m or self.H % m:
+            raise ConfigError(
+                f"rectify size {self.W}x{self.H}: the {model.name} backend needs multiples of {m}"
+            )
         th = config.thresholds
         g = config.graph
         self.graph = FactorGraph(

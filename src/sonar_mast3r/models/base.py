@@ -72,6 +72,8 @@ class PointmapModel(abc.ABC):
     desc_dim: int = 24
     #: True when the backend needs ``T_ij`` and ``K`` (a classical backend).
     needs_pose: bool = False
+    #: Image width and height must be multiples of this (a ViT's patch size).
+    size_multiple: int = 1
 
     def __init__(self, device: torch.device | str = "cpu") -> None:
         self.device = torch.device(device)

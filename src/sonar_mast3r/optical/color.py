@@ -22,6 +22,10 @@ def correct_colors(
     ``mode="equalize"``: global histogram equalization (the paper); ``"clahe"``: contrast-limited
     adaptive equalization with ``clip``; ``"none"``: a copy.
     """
+    if mode not in ("equalize", "clahe", "none"):
+        raise ValueError(f"colour mode must be equalize, clahe or none, got {mode!r}")
+    if image.dtype != np.uint8 or image.ndim != 3 or image.shape[2] != 3:
+        raise ValueError(f"expected a uint8 RGB image (H, W, 3), got {image.dtype} {image.shape}")
     if mode == "none":
         return image.copy()
     ycc = cv2.cvtColor(np.ascontiguousarray(image), cv2.COLOR_RGB2YCrCb)

@@ -78,6 +78,7 @@ class Mast3rBackend(PointmapModel):
         self.model = model.to(dev).eval().requires_grad_(False)
         self.model.use_channels_last(dev.type == "cpu" if channels_last is None else channels_last)
         self.desc_dim = model.config.desc_dim
+        self.size_multiple = model.config.patch_size
 
     @classmethod
     def from_checkpoint(

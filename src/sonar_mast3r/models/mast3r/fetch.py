@@ -44,6 +44,10 @@ def download_checkpoint(
     from sonar_mast3r.models.mast3r.checkpoint import _atomic_target
 
     dest = Path(dest)
+    try:  # a destination that cannot be written is no network problem: say so first
+        dest.parent.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise CheckpointError(f"cannot write {dest}: {exc}") from None
     try:
         with urllib.request.urlopen(url, timeout=timeout) as resp, _atomic_target(dest) as tmp:
             total = resp.headers.get("Content-Length")

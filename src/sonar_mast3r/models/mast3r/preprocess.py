@@ -159,6 +159,11 @@ def prepare_image(
     resample = Image.Resampling.LANCZOS if max(W0, H0) > long_side else Image.Resampling.BICUBIC
     pil = pil.resize(new, resample=resample)
     box = crop_box_16(new, square_ok)
+    if box[2] - box[0] < 16 or box[3] - box[1] < 16:
+        raise ConfigError(
+            f"a {W0}x{H0} image resized to {new[0]}x{new[1]} leaves less than one 16-px patch "
+            "in one direction; give a less elongated image"
+        )
     cropped = np.asarray(pil.crop(box)).copy()
     cam = adjust_intrinsics(camera, new, box, convention) if camera is not None else None
     return PreparedImage(
