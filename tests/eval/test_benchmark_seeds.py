@@ -78,11 +78,16 @@ def test_group_means_over_runs_count_runs_without_a_map(rows_by_seed):
     oo = g["optical-only"]["A-D"]
     assert (oo["runs"], oo["with_map"], oo["size_error_pct"]) == (2, 1, 50.0)
     assert "E-H" not in g["optical-only"]  # it never ran there
+    # a map that detected nothing counts as a map, and the size mean says it is not in it
+    rows_by_seed[1].append(_row("G", "optical-only", None, 70.0, {"brick": None}, ntu=11.31))
+    gh = group_means(summarize_seeds(rows_by_seed))["optical-only"]["E-H"]
+    assert (gh["runs"], gh["with_map"], gh["with_sizes"], gh["size_error_pct"]) == (1, 1, 0, None)
+    assert gh["chamfer_mm"] == 70.0
 
 
 def test_seeds_markdown_lists_groups_presets_and_objects(rows_by_seed):
     md = seeds_markdown(summarize_seeds(rows_by_seed))
-    assert "| sonar-mast3r | A-D | 4 | 4 | 8.0 | 24.5 |" in md
+    assert "| sonar-mast3r | A-D | 4 | 4 | 4 | 8.0 | 24.5 |" in md
     assert "| A | 0.5 | sonar-mast3r | 2/2 | 4/4 | 4.0 (2.0..6.0) |" in md
     assert "| 6.0 / 20.0 | 2.0 / 22.0 |" in md
     assert "| C | 2.61 | optical-only | 1/2 | 1/4 |" in md and "| no map |" in md

@@ -97,6 +97,25 @@ def test_similarity_alignment_recovers_unscaled_run(tmp_path, toy_gt, toy_mesh, 
     assert res.scene.fscore["1cm"] > 0.95
     assert res.mean_size_error_pct < 3
     assert res.trajectory.ate_rmse < 0.02
+    # without a map the trajectory is aligned on its own, not left in its frame
+    (tmp_path / "run" / "reconstruction.ply").unlink()
+    write_ply_points(tmp_path / "run" / "reconstruction.ply", np.zeros((0, 3)))
+    res = evaluate_run(load_run(tmp_path / "run"), ds, prepared=prepared)
+    assert not res.produced and res.trajectory.alignment == "sim3"
+    assert res.trajectory.scale == pytest.approx(3.0, rel=0.01) and res.trajectory.ate_rmse < 0.02
+
+
+def test_points_outside_the_roi_are_counted_not_scored(tmp_path, toy_gt, toy_mesh, prepared):
+    """The GT is sampled inside the ROI only: points beyond it are left out (and counted)."""
+    ds = _dataset(toy_gt, tmp_path)
+    t, T = _camera_path()
+    pts = noisy_samples(toy_mesh, 20_000, 0.0005)  # fewer than CFG.max_points: all scored
+    inside = np.all((pts >= CFG.roi_lo) & (pts <= CFG.roi_hi), axis=1)
+    far = pts[inside][:5000] + [0.0, 0.0, -0.3]  # below the ROI's floor
+    _write_run(tmp_path / "run", np.concatenate([pts, far]), T[::2], t[::2])
+    res = evaluate_run(load_run(tmp_path / "run"), ds, prepared=prepared)
+    assert res.points_outside_roi == (~inside).sum() + 5000
+    assert res.scene.n_points == inside.sum() and res.scene.fscore["1cm"] > 0.95
 
 
 @pytest.fixture(scope="module")

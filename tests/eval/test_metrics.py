@@ -24,6 +24,20 @@ def test_sample_surface_density_and_roi(toy_mesh):
     assert len(full) == pytest.approx(toy_mesh.area / 0.005**2, rel=0.01)
 
 
+def test_a_face_crossing_the_roi_with_every_vertex_outside_is_sampled():
+    """A tall wall from below to above the ROI (the tank's wall) keeps its part inside."""
+    import trimesh
+
+    wall = trimesh.Trimesh(
+        vertices=[[0.5, -1, -1], [0.5, 1, -1], [0.5, 1, 2], [0.5, -1, 2]],
+        faces=[[0, 1, 2], [0, 2, 3]],
+    )
+    lo, hi = np.array([0.0, -0.5, 0.0]), np.array([1.0, 0.5, 0.5])
+    pts = sample_surface(wall, 0.01, lo=lo, hi=hi)
+    assert len(pts) == pytest.approx(0.5 / 0.01**2, rel=0.05)  # the 1 m x 0.5 m inside
+    assert np.all((pts >= lo) & (pts <= hi))
+
+
 def test_exact_reconstruction_scores_high(toy_mesh):
     gt = sample_surface(toy_mesh, 0.005, seed=0)
     rec = noisy_samples(toy_mesh, 30_000, 0.002)

@@ -180,3 +180,16 @@ def test_cli_simulate_keeps_what_the_config_file_says(tmp_path, capsys):
     with pytest.raises(SystemExit) as e:  # --preset all writes OUT/A..H, not into a dataset
         main(["simulate", "--preset", "all", "--config", str(cfg), "--out", str(out)])
     assert e.value.code == 2 and "is a dataset" in " ".join(capsys.readouterr().err.split())
+
+
+def test_motion_blur_spans_the_exposure_at_the_arm_s_speed():
+    """The tiny config squeezes the tour into 30 frames; the blur must not grow with it."""
+    from sonar_mast3r.sim import load_config
+    from sonar_mast3r.sim.simulate import Simulator
+
+    cfg = load_config("tiny", **{"camera.motion_blur_subframes": 4, "sonar_frames": 3})
+    sim = Simulator(cfg)
+    true = sim.camera_poses[2]
+    sub = sim._blur_poses(5, 4)
+    moved = np.linalg.norm(sub[-1][:3, 3] - true[5][:3, 3])
+    assert 0 < moved < 0.005  # 30 ms at a few cm/s; the squeezed path moved 50 mm

@@ -375,8 +375,10 @@ def group_means(
     """Per method and preset group: the mean size error and Chamfer over all its runs.
 
     A run is one (preset, seed); runs without a reconstruction are counted, not averaged
-    (``runs`` against ``with_map``). Returns ``{method: {group: {"runs", "with_map",
-    "size_error_pct", "chamfer_mm"}}}``, groups without any run of the method left out.
+    (``runs`` against ``with_map``), and a map that detected no object has no size error
+    (``with_sizes``: the runs the size mean is over). Returns ``{method: {group: {"runs",
+    "with_map", "with_sizes", "size_error_pct", "chamfer_mm"}}}``, groups without any run of
+    the method left out.
     """
     groups = PRESET_GROUPS if groups is None else groups
     runs: dict[tuple[str, str], list[tuple[float | None, float | None]]] = {}
@@ -391,6 +393,7 @@ def group_means(
         out.setdefault(method, {})[name] = {
             "runs": len(vals),
             "with_map": sum(v != (None, None) for v in vals),
+            "with_sizes": len(sizes),
             "size_error_pct": float(np.mean(sizes)) if sizes else None,
             "chamfer_mm": float(np.mean(chamfers)) if chamfers else None,
         }
@@ -410,13 +413,14 @@ def seeds_markdown(stats: list[SeedRow], groups: dict[str, str] | None = None) -
 
     seeds = sorted({s for st in stats for s in st.seeds})
     lines = [
-        "| method | presets | runs | with a map | mean size error [%] | mean Chamfer-L1 [mm] |",
-        "|---|---|---:|---:|---:|---:|",
+        "| method | presets | runs | with a map | with sizes | mean size error [%] | "
+        "mean Chamfer-L1 [mm] |",
+        "|---|---|---:|---:|---:|---:|---:|",
     ]
     for method, per_group in group_means(stats, groups).items():
         for name, g in per_group.items():
             lines.append(
-                f"| {method} | {name} | {g['runs']} | {g['with_map']} | "
+                f"| {method} | {name} | {g['runs']} | {g['with_map']} | {g['with_sizes']} | "
                 f"{fmt(g['size_error_pct'], '.1f')} | {fmt(g['chamfer_mm'], '.1f')} |"
             )
     lines += [

@@ -219,6 +219,8 @@ class EvalResult:
     occupancy_surface: OccupancyMetrics | None = None
     trajectory: TrajectoryMetrics | None = None
     alignment: dict[str, Any] = field(default_factory=lambda: {"kind": "none", "scale": 1.0})
+    points_outside_roi: int = 0
+    """Points left out of the surface metrics: outside the ROI, where there are no GT samples."""
     run: dict[str, Any] = field(default_factory=dict)
     dataset: dict[str, Any] = field(default_factory=dict)
     points_eval: np.ndarray | None = None
@@ -245,6 +247,7 @@ class EvalResult:
             "surface": {
                 "scene": self.scene.to_dict() if self.scene else None,
                 "objects": self.objects_surface.to_dict() if self.objects_surface else None,
+                "points_outside_roi": self.points_outside_roi,
             },
             "object_sizes": self.sizes.to_dict() if self.sizes else None,
             "occupancy": {
@@ -368,15 +371,22 @@ def evaluate_points(
                 "matrix": S.tolist(),
             }
         res.points_eval, res.colors_eval = pts, cols
-        res.scene = surface_metrics(pts, prepared.samples, cfg.thresholds, gt_tree=prepared.tree)
+        # the GT surface is sampled inside the ROI only: score the points there too
+        roi = pts
+        if cfg.roi_lo is not None and cfg.roi_hi is not None:
+            roi = pts[np.all((pts >= cfg.roi_lo) & (pts <= cfg.roi_hi), axis=1)]
+        res.points_outside_roi = len(pts) - len(roi)
+        res.scene = surface_metrics(roi, prepared.samples, cfg.thresholds, gt_tree=prepared.tree)
         res.objects_surface = surface_metrics(
-            prepared.object_region(pts), prepared.object_samples, cfg.thresholds
+            prepared.object_region(roi), prepared.object_samples, cfg.thresholds
         )
         res.sizes = size_table(pts, prepared.gt.objects, cfg.objects, prepared.gt.floor)
     elif prepared.gt.objects:
         res.sizes = size_table(np.zeros((0, 3)), prepared.gt.objects, cfg.objects)
     if traj_T_est is not None:
-        if alignment == "sim3":
+        if alignment == "sim3" and not res.produced:  # no map to align: the trajectory itself
+            res.trajectory, _ = trajectory_errors(traj_T_est, traj_T_ref, alignment="sim3")
+        elif alignment == "sim3":
             T_al = np.einsum("ij,njk->nik", S, traj_T_est)
             s = np.cbrt(np.linalg.det(S[:3, :3]))
             T_al[:, :3, :3] /= s  # keep rotations orthonormal; positions carry the scale

@@ -27,12 +27,16 @@ DEFAULT_THRESHOLDS: tuple[float, ...] = (0.01, 0.02, 0.05, 0.10)
 
 
 def crop_mesh(mesh, lo: np.ndarray | None, hi: np.ndarray | None):
-    """The faces of a ``trimesh.Trimesh`` with at least one vertex inside the box ``[lo, hi]``."""
+    """The faces of a ``trimesh.Trimesh`` whose bounding box overlaps the box ``[lo, hi]``.
+
+    A superset of the faces that reach into the box (a large face can cross it with every
+    vertex outside, as the tank wall does); callers drop the samples outside.
+    """
     if lo is None or hi is None:
         return mesh
     lo, hi = np.asarray(lo, float), np.asarray(hi, float)
-    inside_v = np.all((mesh.vertices >= lo) & (mesh.vertices <= hi), axis=1)
-    keep = inside_v[mesh.faces].any(axis=1)
+    tri = mesh.vertices[mesh.faces]  # (F, 3, 3)
+    keep = np.all((tri.min(axis=1) <= hi) & (tri.max(axis=1) >= lo), axis=1)
     out = mesh.submesh([np.nonzero(keep)[0]], append=True, repair=False)
     return out
 

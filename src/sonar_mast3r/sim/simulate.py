@@ -249,7 +249,9 @@ class Simulator:
         span = max(len(t_true) - 1, 1) / c.timing.rate_hz
         scale = self.tour.duration / span
         tau0 = (t_true[i] - t_true[0]) * scale
-        taus = tau0 + np.linspace(0, c.camera.exposure_time_s * scale, n_sub)[1:]
+        # the exposure, like a logging delay (pass_timing), is in nominal path time: a short
+        # dataset that compresses the path must not stretch the blur with it
+        taus = tau0 + np.linspace(0, c.camera.exposure_time_s, n_sub)[1:]
         return list(self.tour.at(taus) @ self.extrinsics["camera_true"])
 
     def ground_truth(self, mesh_dir: Path | None = None) -> GroundTruth:
