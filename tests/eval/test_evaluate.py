@@ -111,7 +111,7 @@ def test_points_outside_the_roi_are_counted_not_scored(tmp_path, toy_gt, toy_mes
     t, T = _camera_path()
     pts = noisy_samples(toy_mesh, 20_000, 0.0005)  # fewer than CFG.max_points: all scored
     inside = np.all((pts >= CFG.roi_lo) & (pts <= CFG.roi_hi), axis=1)
-    far = pts[inside][:5000] + [0.0, 0.0, -0.3]  # below the ROI's floor
+    far = pts[inside][:5000] + np.array([0.0, 0.0, -0.3])  # below the ROI's floor
     _write_run(tmp_path / "run", np.concatenate([pts, far]), T[::2], t[::2])
     res = evaluate_run(load_run(tmp_path / "run"), ds, prepared=prepared)
     assert res.points_outside_roi == (~inside).sum() + 5000
