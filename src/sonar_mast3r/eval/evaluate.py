@@ -88,6 +88,17 @@ class EvalConfig(BaseModel):
     icp_gt_points: int = Field(
         100_000, gt=0, description="GT samples subsampled for the symmetric ICP's GT side"
     )
+    completeness: Literal["observed", "whole"] = Field(
+        "observed",
+        description="completeness/recall over the GT surface the camera or the sonar saw "
+        "(spec §7.3 default; needs the true poses) or over the whole mesh in the ROI",
+    )
+    observed_radius: float = Field(
+        0.01, gt=0.0, description="a GT sample within this of a sensor's first hit is observed"
+    )
+    observed_camera_stride: int = Field(2, ge=1, description="camera pixels ray-cast: every k-th")
+    observed_sonar_beam_stride: int = Field(2, ge=1, description="sonar beams ray-cast: every k-th")
+    observed_sonar_elevations: int = Field(16, ge=1, description="elevation rays per sonar beam")
     seed: int = 0
 
 
@@ -108,6 +119,7 @@ class PreparedGroundTruth:
             mesh = _load_mesh(gt.scene_mesh_path)
         lo = None if cfg.roi_lo is None else np.array(cfg.roi_lo)
         hi = None if cfg.roi_hi is None else np.array(cfg.roi_hi)
+        self.mesh = mesh
         self.samples = sample_surface(mesh, cfg.surface_spacing, lo=lo, hi=hi, seed=cfg.seed)
         if len(self.samples) == 0:
             raise DatasetError(Path(str(gt.scene_mesh_path)), "no GT surface inside the ROI")
@@ -117,6 +129,18 @@ class PreparedGroundTruth:
             near |= points_in_obb(self.samples, o, cfg.object_margin)
         self.object_mask = near & above_floor(self.samples, cfg.objects, gt.floor)
         self.object_samples = self.samples[self.object_mask]
+        self.observed: np.ndarray | None = None
+        """(M,) samples a sensor saw (:meth:`observe`); None: completeness over all."""
+
+    def observe(self, hits: np.ndarray) -> None:
+        """Mark the samples within ``observed_radius`` of the sensors' first hits (K, 3)."""
+        from sonar_mast3r.eval.observed import observed_mask
+
+        self.observed = observed_mask(self.samples, hits, self.config.observed_radius)
+
+    @property
+    def object_observed(self) -> np.ndarray | None:
+        return None if self.observed is None else self.observed[self.object_mask]
 
     def object_region(self, points: np.ndarray) -> np.ndarray:
         """The points (N, 3) near a GT object (inside a box inflated by the size margin, above
@@ -129,9 +153,32 @@ class PreparedGroundTruth:
 
     @classmethod
     def from_dataset(cls, dataset: Dataset, config: EvalConfig | None = None):
+        """GT samples of ``dataset``; with ``completeness="observed"``, the part its camera
+        and sonar saw from their true poses (where the ground truth has them)."""
         if dataset.ground_truth is None:
             raise DatasetError(dataset.root, "dataset has no ground truth (a simulated dataset?)")
-        return cls(dataset.ground_truth, config)
+        prep = cls(dataset.ground_truth, config)
+        if prep.config.completeness == "observed":
+            hits = sensor_hits(dataset, prep.mesh, prep.config)
+            if hits is not None:
+                prep.observe(hits)
+        return prep
+
+
+def sensor_hits(dataset: Dataset, mesh, cfg: EvalConfig) -> np.ndarray | None:
+    """First hits (K, 3) of the camera and sonar rays from the true poses; None without any."""
+    from sonar_mast3r.eval.observed import camera_rays, first_hits, sonar_rays
+
+    gt = dataset.ground_truth
+    parts = []
+    if dataset.optical is not None and gt.camera_poses is not None:
+        rays = camera_rays(dataset.optical.camera, cfg.observed_camera_stride)
+        parts.append(first_hits(mesh, gt.camera_poses, rays))
+    if dataset.acoustic is not None and gt.sonar_poses is not None:
+        g = dataset.acoustic.geometry
+        rays = sonar_rays(g, cfg.observed_sonar_beam_stride, cfg.observed_sonar_elevations)
+        parts.append(first_hits(mesh, gt.sonar_poses, rays, g.min_range, g.max_range))
+    return np.concatenate(parts) if parts else None
 
 
 def _load_mesh(path: Path):
@@ -376,9 +423,14 @@ def evaluate_points(
         if cfg.roi_lo is not None and cfg.roi_hi is not None:
             roi = pts[np.all((pts >= cfg.roi_lo) & (pts <= cfg.roi_hi), axis=1)]
         res.points_outside_roi = len(pts) - len(roi)
-        res.scene = surface_metrics(roi, prepared.samples, cfg.thresholds, gt_tree=prepared.tree)
+        res.scene = surface_metrics(
+            roi, prepared.samples, cfg.thresholds, gt_tree=prepared.tree, observed=prepared.observed
+        )
         res.objects_surface = surface_metrics(
-            prepared.object_region(roi), prepared.object_samples, cfg.thresholds
+            prepared.object_region(roi),
+            prepared.object_samples,
+            cfg.thresholds,
+            observed=prepared.object_observed,
         )
         res.sizes = size_table(pts, prepared.gt.objects, cfg.objects, prepared.gt.floor)
     elif prepared.gt.objects:

@@ -113,6 +113,11 @@ class SurfaceMetrics:
     fscore: dict[str, float] = field(default_factory=dict)
     n_points: int = 0
     n_gt_samples: int = 0
+    """GT samples completeness and recall are over (the observed ones, when a mask is given)."""
+    completeness_whole: DistanceStats | None = None
+    """Completeness over every GT sample (observed or not): the whole-mesh variant."""
+    recall_whole: dict[str, float] = field(default_factory=dict)
+    n_gt_whole: int = 0
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -142,37 +147,40 @@ def surface_metrics(
     thresholds: tuple[float, ...] = DEFAULT_THRESHOLDS,
     *,
     gt_tree: cKDTree | None = None,
+    observed: np.ndarray | None = None,
 ) -> SurfaceMetrics:
     """Compare reconstructed points (N, 3) with GT surface samples (M, 3).
 
+    Accuracy and precision measure every point against every sample. Completeness, recall
+    (and so Chamfer-L1 and F-score) are over the samples ``observed`` (M,) marks, the surface
+    a sensor saw (spec-simulator §7.3: the observable part by default); the whole-mesh
+    variant is reported as ``completeness_whole`` / ``recall_whole``. ``None``: all samples.
     An empty reconstruction gets NaN distances, zero precision and recall: "no reconstruction"
     is reported, not hidden.
     """
     points = np.asarray(points, dtype=np.float64).reshape(-1, 3)
     points = points[np.all(np.isfinite(points), axis=1)]
     gt_samples = np.asarray(gt_samples, dtype=np.float64).reshape(-1, 3)
-    if len(points) == 0 or len(gt_samples) == 0:
+    seen = np.ones(len(gt_samples), bool) if observed is None else np.asarray(observed, bool)
+    n_seen = int(seen.sum())
+    if len(points) == 0 or n_seen == 0:
         nan = float("nan")
         zeros = {threshold_key(t): 0.0 for t in thresholds}
+        none = DistanceStats.of(np.zeros(0))
         return SurfaceMetrics(
-            DistanceStats.of(np.zeros(0)),
-            DistanceStats.of(np.zeros(0)),
-            nan,
-            dict(zeros),
-            dict(zeros),
-            dict(zeros),
-            len(points),
-            len(gt_samples),
-        )
+            none, none, nan, dict(zeros), dict(zeros), dict(zeros), len(points), n_seen,
+            none, dict(zeros), len(gt_samples),
+        )  # fmt: skip
     tree = gt_tree if gt_tree is not None else surface_tree(gt_samples)
     d_acc, _ = tree.query(points, k=1, workers=-1)
-    d_comp, _ = surface_tree(points).query(gt_samples, k=1, workers=-1)
-    prec, rec, f = {}, {}, {}
+    d_all, _ = surface_tree(points).query(gt_samples, k=1, workers=-1)
+    d_comp = d_all[seen]
+    prec, rec, f, rec_all = {}, {}, {}, {}
     for t in thresholds:
         key = threshold_key(t)
         p = float(np.mean(d_acc < t))
         r = float(np.mean(d_comp < t))
-        prec[key], rec[key] = p, r
+        prec[key], rec[key], rec_all[key] = p, r, float(np.mean(d_all < t))
         f[key] = 2 * p * r / (p + r) if p + r > 0 else 0.0
     acc, comp = DistanceStats.of(d_acc), DistanceStats.of(d_comp)
     return SurfaceMetrics(
@@ -183,6 +191,9 @@ def surface_metrics(
         rec,
         f,
         len(points),
+        n_seen,
+        DistanceStats.of(d_all),
+        rec_all,
         len(gt_samples),
     )
 
