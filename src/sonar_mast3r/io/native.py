@@ -31,12 +31,15 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
+import io
 import json
 import os
 import re
 import shutil
 import tempfile
+import threading
 import zipfile
+import zlib
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Annotated, Any, Literal
@@ -888,18 +891,32 @@ def read_pose_csv(
     return idx_f.astype(np.int64), t, poses
 
 
+# CPython before 3.11.8 and 3.12.1 (gh-106905): ast.parse in two threads at once may raise
+# "SystemError: AST constructor recursion depth mismatch". numpy parses every .npy header
+# with ast.literal_eval and frames are read by a thread pool (parallel_map), so the parse
+# takes this lock; the inflating, the slow part, does not.
+_NPY_PARSE_LOCK = threading.Lock()
+
+
 def _load_npz(path: Path, keys: Sequence[str]) -> dict[str, np.ndarray]:
+    """The arrays ``keys`` of an ``.npz`` file (safe to call from several threads)."""
     if not path.is_file():
         raise DatasetError(path, "file not found")
     try:
-        with np.load(path, allow_pickle=False) as z:
-            missing = [k for k in keys if k not in z.files]
+        with zipfile.ZipFile(path) as zf:
+            names = [n[:-4] for n in zf.namelist() if n.endswith(".npy")]
+            missing = [k for k in keys if k not in names]
             if missing:
-                raise DatasetError(path, f"missing arrays {missing} (has {z.files})")
-            return {k: z[k] for k in keys}
+                raise DatasetError(path, f"missing arrays {missing} (has {names})")
+            out = {}
+            for k in keys:
+                raw = zf.read(f"{k}.npy")
+                with _NPY_PARSE_LOCK:
+                    out[k] = np.lib.format.read_array(io.BytesIO(raw), allow_pickle=False)
+            return out
     except DatasetError:
         raise
-    except (zipfile.BadZipFile, OSError, ValueError, EOFError) as exc:
+    except (zipfile.BadZipFile, OSError, ValueError, EOFError, zlib.error) as exc:
         raise DatasetError(
             path, f"cannot read npz archive (truncated or corrupt?): {exc}"
         ) from None
