@@ -116,6 +116,9 @@ def test_points_outside_the_roi_are_counted_not_scored(tmp_path, toy_gt, toy_mes
     res = evaluate_run(load_run(tmp_path / "run"), ds, prepared=prepared)
     assert res.points_outside_roi == (~inside).sum() + 5000
     assert res.scene.n_points == inside.sum() and res.scene.fscore["1cm"] > 0.95
+    from sonar_mast3r.eval.report import summary_markdown
+
+    assert f"{res.points_outside_roi} points lie outside the ROI" in summary_markdown(res)
 
 
 @pytest.fixture(scope="module")

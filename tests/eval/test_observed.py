@@ -60,3 +60,9 @@ def test_observed_completeness_on_a_simulated_dataset(sim_dataset):
     # the truth itself, seen part only, is complete over the observed surface
     m = surface_metrics(prep.samples[prep.observed], prep.samples, (0.01,), observed=prep.observed)
     assert m.recall["1cm"] == pytest.approx(1.0) and m.recall_whole["1cm"] < 1.0
+    from sonar_mast3r.eval.evaluate import evaluate_points
+    from sonar_mast3r.eval.report import summary_markdown
+
+    res = evaluate_points(prep.samples[prep.observed][::50], prep)
+    assert res.scene.n_gt_samples == prep.observed.sum() < res.scene.n_gt_whole
+    assert "the camera or the sonar saw" in summary_markdown(res)

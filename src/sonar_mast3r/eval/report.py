@@ -267,6 +267,20 @@ def summary_markdown(res: EvalResult) -> str:
                 + f" | {m.n_points} |"
             )
         out.append("")
+        m = res.scene
+        if m.n_gt_whole and m.n_gt_samples < m.n_gt_whole:
+            whole = m.completeness_whole.mean if m.completeness_whole else float("nan")
+            out.append(
+                f"Completeness is over the ground-truth surface the camera or the sonar saw "
+                f"({m.n_gt_samples} of {m.n_gt_whole} samples); over the whole surface in the "
+                f"ROI it is {_fmt(1000 * whole, '.1f')} mm."
+            )
+        if res.points_outside_roi:
+            out.append(
+                f"{res.points_outside_roi} points lie outside the ROI, where there is no "
+                "ground truth, and are not scored."
+            )
+        out.append("")
     occ = [
         (n, m)
         for n, m in (
