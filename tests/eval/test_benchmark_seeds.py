@@ -160,3 +160,16 @@ def test_run_over_seeds_writes_one_folder_per_seed_and_the_summary(
     assert (tmp_path / "summary.png").stat().st_size > 10_000
     with pytest.raises(ValueError, match="repeat"):
         bm.run_turbidity_seeds(cfg, [1, 1], tmp_path / "again")
+
+
+def test_the_recorded_config_says_what_was_run():
+    from sonar_mast3r.eval.benchmark import BenchmarkConfig, effective_config
+
+    quick = effective_config(BenchmarkConfig(quick=True))
+    assert quick.fusion_preset == "fusion_stereo"
+    assert (quick.camera_rate_hz, quick.sonar_frames) == (3.0, 120)  # the demo scene's
+    full = effective_config(BenchmarkConfig(fusion_preset="mine.yaml"))
+    assert full.fusion_preset == "mine.yaml" and (full.camera_rate_hz, full.sonar_frames) == (
+        2.0,
+        200,
+    )

@@ -193,3 +193,36 @@ def test_motion_blur_spans_the_exposure_at_the_arm_s_speed():
     sub = sim._blur_poses(5, 4)
     moved = np.linalg.norm(sub[-1][:3, 3] - true[5][:3, 3])
     assert 0 < moved < 0.005  # 30 ms at a few cm/s; the squeezed path moved 50 mm
+
+
+def test_random_layout_places_all_ten_objects_within_the_constraints():
+    import math
+
+    from sonar_mast3r.sim import load_config
+    from sonar_mast3r.sim.scene import (
+        OBJECT_SIZES,
+        _footprint,
+        _polygon_gap,
+        build_object,
+        random_layout,
+    )
+
+    scene = load_config("tiny").scene
+    names = list(OBJECT_SIZES)
+    meshes = {n: build_object(n, scene, 0)[0] for n in names}
+    for seed in range(4):
+        layout = random_layout(names, meshes, seed)
+        assert layout == random_layout(names, meshes, seed)  # deterministic
+        fps = {
+            n: _footprint(meshes[n], x, y, math.radians(yaw)) for n, (x, y, yaw) in layout.items()
+        }
+        for i, a in enumerate(names):
+            for b in names[i + 1 :]:
+                small = min(OBJECT_SIZES[a], OBJECT_SIZES[b]) < 0.25
+                assert _polygon_gap(fps[a], fps[b]) >= (0.05 if small else 0.03) - 1e-9
+        assert max(np.hypot(f[:, 0], f[:, 1]).max() for f in fps.values()) <= 0.85
+        assert all(0.58 <= math.hypot(x + 0.6, y) <= 1.17 for x, y, _ in layout.values())
+    # the gap of two unit squares 0.5 apart, and of overlapping ones
+    sq = np.array([[0.0, 0.0], [1.0, 0.0], [1.0, 1.0], [0.0, 1.0]])
+    assert _polygon_gap(sq, sq + np.array([1.5, 0.0])) == pytest.approx(0.5)
+    assert _polygon_gap(sq, sq + np.array([0.5, 0.5])) == 0.0

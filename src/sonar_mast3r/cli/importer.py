@@ -48,7 +48,9 @@ def import_recording(
     sonar_offset: float = typer.Option(0.0, help="Seconds added to sonar times (clock offset)."),
     camera_offset: float = typer.Option(0.0, help="Seconds added to camera times."),
     max_tf_gap: float = typer.Option(
-        1.0, help="Longest TF dropout (s) interpolated across; frames in longer gaps are skipped."
+        1.0,
+        help="Longest TF dropout (or, for Oculus logs, gap between --trajectory poses) in s "
+        "interpolated across; frames in longer gaps are skipped.",
     ),
     receive_time: bool = typer.Option(
         False, "--receive-time", help="Use the bag's receive times instead of header stamps."

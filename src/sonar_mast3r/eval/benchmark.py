@@ -176,6 +176,7 @@ def run_turbidity_benchmark(cfg: BenchmarkConfig, out: str | Path) -> list[Row]:
                 "timing.rate_hz": cfg.camera_rate_hz,
             },
         )
+    recorded = effective_config(cfg)  # what turbidity.json says was run
     console.rule(f"[bold]simulating presets {''.join(cfg.presets)}")
     t0 = time.perf_counter()
     datasets = simulate_turbidity_sweep(
@@ -260,7 +261,7 @@ def run_turbidity_benchmark(cfg: BenchmarkConfig, out: str | Path) -> list[Row]:
             )
             write_json(
                 out / "turbidity.json",
-                {"config": cfg.model_dump(mode="json"), "rows": [asdict(r) for r in rows]},
+                {"config": recorded.model_dump(mode="json"), "rows": [asdict(r) for r in rows]},
             )
     series: dict[str, list] = {}
     for r in rows:
@@ -271,6 +272,19 @@ def run_turbidity_benchmark(cfg: BenchmarkConfig, out: str | Path) -> list[Row]:
         out / "turbidity", "Turbidity benchmark", cfg, f"seed {cfg.seed}", table_markdown(rows)
     )
     return rows
+
+
+def effective_config(cfg: BenchmarkConfig) -> BenchmarkConfig:
+    """``cfg`` with what it leaves to defaults filled in: the fusion preset, and for
+    ``quick`` the demo scene's camera rate and ping count (the full scene's fields say 2 Hz,
+    200 pings)."""
+    from sonar_mast3r.eval.demo import DemoConfig, default_fusion_preset
+
+    update: dict = {"fusion_preset": cfg.fusion_preset or default_fusion_preset(cfg.backend)}
+    if cfg.quick:
+        demo = DemoConfig()
+        update |= {"camera_rate_hz": demo.camera_rate_hz, "sonar_frames": demo.sonar_frames}
+    return cfg.model_copy(update=update)
 
 
 def _publish(stem: Path, title: str, cfg: BenchmarkConfig, seeds: str, table: str) -> None:
@@ -495,7 +509,7 @@ def run_turbidity_seeds(cfg: BenchmarkConfig, seeds: list[int], out: str | Path)
         write_json(
             out / "summary.json",
             {
-                "config": cfg.model_dump(mode="json", exclude={"seed"}),
+                "config": effective_config(cfg).model_dump(mode="json", exclude={"seed"}),
                 "seeds": list(rows_by_seed),
                 "groups": group_means(stats),
                 "rows": [asdict(st) for st in stats],

@@ -477,30 +477,70 @@ def _footprint(mesh: trimesh.Trimesh, x: float, y: float, yaw: float) -> np.ndar
     return c @ R.T + (x, y)
 
 
+def _polygon_gap(p: np.ndarray, q: np.ndarray) -> float:
+    """Distance between two convex polygons (k, 2), (m, 2) in order; 0 when they overlap."""
+    for poly in (p, q):  # separating axes: the edge normals of both
+        e = np.roll(poly, -1, axis=0) - poly
+        n = np.stack([-e[:, 1], e[:, 0]], 1)
+        a, b = p @ n.T, q @ n.T
+        if np.any((a.max(0) < b.min(0)) | (b.max(0) < a.min(0))):
+            break
+    else:
+        return 0.0
+
+    def vertex_to_edges(v: np.ndarray, poly: np.ndarray) -> float:
+        a, b = poly, np.roll(poly, -1, axis=0)
+        ab = b - a
+        t = np.clip(((v[:, None] - a) * ab).sum(-1) / (ab * ab).sum(-1), 0.0, 1.0)
+        return float(np.linalg.norm(v[:, None] - (a + t[..., None] * ab), axis=-1).min())
+
+    return min(vertex_to_edges(p, q), vertex_to_edges(q, p))
+
+
 def random_layout(
-    names: list[str], meshes: dict[str, trimesh.Trimesh], seed: int, max_radius: float = 0.85
+    names: list[str],
+    meshes: dict[str, trimesh.Trimesh],
+    seed: int,
+    max_radius: float = 0.85,
+    clearance: tuple[float, float] = (0.03, 0.05),
+    pivot: tuple[float, float] = (-0.60, 0.0),
+    pivot_range: tuple[float, float] = (0.58, 1.17),
 ) -> dict[str, tuple[float, float, float]]:
-    """Rejection-sampled layout with >= 5 cm clearance between footprints (spec section 5.4)."""
+    """A rejection-sampled layout with the default layout's constraints (spec section 5.4).
+
+    Every footprint (its box about z) lies within ``max_radius`` of the tank axis, footprints
+    keep ``clearance`` between them (the first value overall, the second next to a small
+    object, size below 0.25 m), and every centre lies ``pivot_range`` (horizontally) from the
+    sonar sweep's pivot, so that the fan covers it. Objects are placed largest first; when
+    one finds no place, the whole layout is drawn again (deterministic per seed).
+    """
     rng = stream(seed, "layout")
-    placed: dict[str, tuple[float, float, float]] = {}
-    circles: list[tuple[np.ndarray, float]] = []
-    for name in sorted(names, key=lambda n: -OBJECT_SIZES[n]):
-        for _ in range(2000):
-            r, a = math.sqrt(rng.uniform(0, 1)) * 0.7, rng.uniform(-math.pi, math.pi)
-            x, y = 0.2 + r * math.cos(a), r * math.sin(a)
-            yaw = rng.uniform(-180, 180)
-            fp = _footprint(meshes[name], x, y, math.radians(yaw))
-            if np.max(np.hypot(fp[:, 0], fp[:, 1])) > max_radius:
-                continue
-            c = fp.mean(0)
-            rad = float(np.max(np.linalg.norm(fp - c, axis=1)))
-            if all(np.linalg.norm(c - c2) > rad + r2 + 0.05 for c2, r2 in circles):
-                placed[name] = (x, y, yaw)
-                circles.append((c, rad))
-                break
+    order = sorted(names, key=lambda n: -OBJECT_SIZES[n])
+    small = {n: OBJECT_SIZES[n] < 0.25 for n in names}
+    for _attempt in range(100):
+        placed: dict[str, tuple[float, float, float]] = {}
+        prints: list[tuple[str, np.ndarray]] = []
+        for name in order:
+            for _ in range(1000):
+                r, a = math.sqrt(rng.uniform(0, 1)) * max_radius, rng.uniform(-math.pi, math.pi)
+                x, y = r * math.cos(a), r * math.sin(a)
+                if not pivot_range[0] <= math.hypot(x - pivot[0], y - pivot[1]) <= pivot_range[1]:
+                    continue
+                fp = _footprint(meshes[name], x, y, math.radians(yaw := rng.uniform(-180, 180)))
+                if np.max(np.hypot(fp[:, 0], fp[:, 1])) > max_radius:
+                    continue
+                if all(
+                    _polygon_gap(fp, other) >= clearance[small[name] or small[o]]
+                    for o, other in prints
+                ):
+                    placed[name] = (x, y, yaw)
+                    prints.append((name, fp))
+                    break
+            else:
+                break  # no place for this one: draw the whole layout again
         else:
-            raise ConfigError(f"random layout: could not place {name} (seed {seed})")
-    return placed
+            return placed
+    raise ConfigError(f"random layout: could not place all of {order} (seed {seed})")
 
 
 def build_scene(cfg: SceneConfig, seed: int, *, with_floor: bool = True) -> Scene:
