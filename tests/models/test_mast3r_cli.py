@@ -86,3 +86,38 @@ def test_convert_command(app, tmp_path, shared_dir: Path):
     assert isinstance(res.exception, CheckpointError)
     assert "missing" in str(res.exception) or "shape" in str(res.exception)
     assert not (tmp_path / "o.st").exists()
+
+
+def test_download_is_verified_before_it_is_put_in_place(tmp_path):
+    """A file that fails the check never appears at the destination."""
+    import http.server
+    import threading
+
+    (tmp_path / "srv").mkdir()
+    (tmp_path / "srv" / "w.pth").write_bytes(b"not a checkpoint")
+
+    class Quiet(http.server.SimpleHTTPRequestHandler):
+        def __init__(self, *a, **k):
+            super().__init__(*a, directory=str(tmp_path / "srv"), **k)
+
+        def log_message(self, *a):
+            pass
+
+    server = http.server.ThreadingHTTPServer(("127.0.0.1", 0), Quiet)
+    threading.Thread(target=server.serve_forever, daemon=True).start()
+    url = f"http://127.0.0.1:{server.server_address[1]}/w.pth"
+    try:
+
+        def refuse(path):
+            raise CheckpointError(f"{path}: bad")
+
+        with pytest.raises(CheckpointError, match="bad"):
+            download_checkpoint(tmp_path / "out" / "w.pth", url=url, timeout=5, verify=refuse)
+        assert not list((tmp_path / "out").iterdir())  # no file, no temporary left
+        seen = []
+        got = download_checkpoint(
+            tmp_path / "out" / "w.pth", url=url, timeout=5, verify=seen.append
+        )
+        assert got.read_bytes() == b"not a checkpoint" and seen and not seen[0].exists()
+    finally:
+        server.shutdown()

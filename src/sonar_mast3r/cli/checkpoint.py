@@ -63,8 +63,9 @@ def register(app: typer.Typer) -> None:
         """Download the official MASt3R ViT-L/512 metric weights (about 2.6 GB).
 
         Shows the non-commercial licence of the weights first and asks to accept it (or pass
-        --accept-licence). Writes OUTPUT atomically, then checks the file's keys and shapes.
-        Fails with a clear message when the machine is offline.
+        --accept-licence). Checks the downloaded file's keys and shapes, then writes OUTPUT
+        atomically (a file that fails the check is not kept). Fails with a clear message when
+        the machine is offline.
         """
         from rich.console import Console
         from rich.progress import (
@@ -75,14 +76,13 @@ def register(app: typer.Typer) -> None:
             TransferSpeedColumn,
         )
 
-        from sonar_mast3r.models.mast3r.checkpoint import convert_checkpoint, read_checkpoint
+        from sonar_mast3r.models.mast3r.checkpoint import convert_checkpoint
         from sonar_mast3r.models.mast3r.fetch import (
             CHECKPOINT_NAME,
             LICENCE_TEXT,
             OFFICIAL_URL,
             download_checkpoint,
         )
-        from sonar_mast3r.models.mast3r.model import Mast3rNet, resolve_config
 
         if not timeout > 0:
             raise ConfigError(f"--timeout must be a positive number of seconds, got {timeout}")
@@ -95,6 +95,7 @@ def register(app: typer.Typer) -> None:
                 raise ConfigError("the weight licence was not accepted; nothing downloaded")
         dest = output or _DEFAULT_DIR / CHECKPOINT_NAME
         src = url or OFFICIAL_URL
+        verified: list[int] = []
         with Progress(
             "[progress.description]{task.description}",
             BarColumn(),
@@ -109,23 +110,30 @@ def register(app: typer.Typer) -> None:
                 src,
                 timeout=timeout,
                 progress=lambda done, total: bar.update(task, completed=done, total=total),
+                verify=lambda tmp: verified.append(_verify(tmp, str(dest))),
             )
-        # Verify before declaring success: safe to unpickle, official keys and shapes.
-        import torch
-
-        from sonar_mast3r.models.mast3r.checkpoint import check_state_dict
-
-        ckpt = read_checkpoint(dest)
-        with torch.device("meta"):
-            net = Mast3rNet(resolve_config(None, ckpt.constructor))
-        check_state_dict(net, ckpt.state_dict, str(dest))
-        typer.echo(f"saved {dest} ({len(ckpt.state_dict)} tensors, keys and shapes verified)")
+        typer.echo(f"saved {dest} ({verified[0]} tensors, keys and shapes verified)")
         if safetensors:
             st = dest.with_suffix(".safetensors")
             convert_checkpoint(dest, st)
             typer.echo(f"wrote {st}")
 
     app.add_typer(group, name="checkpoint")
+
+
+def _verify(path: Path, name: str) -> int:
+    """Safe to unpickle, the official keys and shapes (before the file is put in place);
+    returns the tensor count."""
+    import torch
+
+    from sonar_mast3r.models.mast3r.checkpoint import check_state_dict, read_checkpoint
+    from sonar_mast3r.models.mast3r.model import Mast3rNet, resolve_config
+
+    ckpt = read_checkpoint(path)
+    with torch.device("meta"):
+        net = Mast3rNet(resolve_config(None, ckpt.constructor))
+    check_state_dict(net, ckpt.state_dict, name)
+    return len(ckpt.state_dict)
 
 
 def _read_config(path: Path) -> dict:

@@ -28,6 +28,7 @@ def download_checkpoint(
     url: str = OFFICIAL_URL,
     timeout: float = 30.0,
     progress: Callable[[int, int | None], None] | None = None,
+    verify: Callable[[Path], None] | None = None,
 ) -> Path:
     """Stream ``url`` to ``dest`` atomically (a partial download never appears at ``dest``).
 
@@ -36,6 +37,8 @@ def download_checkpoint(
         url: source (the official NAVER LABS address by default).
         timeout: seconds to wait for the connection and for each read.
         progress: called as ``progress(bytes_done, total_or_None)`` after every chunk.
+        verify: called with the complete temporary file before it is renamed to ``dest``;
+            an exception it raises leaves nothing at ``dest``.
 
     Raises:
         CheckpointError: the server cannot be reached (offline machine), answers with an
@@ -66,6 +69,8 @@ def download_checkpoint(
                 raise CheckpointError(
                     f"download of {url} stopped after {done} of {total_n} bytes; run fetch again"
                 )
+            if verify is not None:
+                verify(tmp)
     except urllib.error.HTTPError as exc:
         raise CheckpointError(
             f"could not download {url}: the server answered HTTP {exc.code} {exc.reason}"
