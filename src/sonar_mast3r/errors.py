@@ -52,3 +52,12 @@ def validation_problems(exc: Any) -> str:
     return "; ".join(
         f"{'.'.join(str(p) for p in e['loc']) or '<root>'}: {e['msg']}" for e in exc.errors()
     )
+
+
+def yaml_problem(exc: Exception) -> str:
+    """A PyYAML error as one line: ``line L, column C: problem`` (its own text has carets)."""
+    mark = getattr(exc, "problem_mark", None)
+    problem = getattr(exc, "problem", None) or " ".join(str(exc).split())
+    if mark is None:
+        return str(problem)
+    return f"line {mark.line + 1}, column {mark.column + 1}: {problem}"

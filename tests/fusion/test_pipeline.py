@@ -99,6 +99,10 @@ def test_config_presets_and_validation(tmp_path) -> None:
     bad.write_text("thresholds: {tau_x: 1}\n")
     with pytest.raises(ConfigError, match="tau_x"):
         load_fusion_config(bad)
+    bad.write_text("thresholds: {tau_k: 0.3\nfoo: [1, 2\n")  # one line, not PyYAML's carets
+    with pytest.raises(ConfigError, match=r"not valid YAML: line 2, column 4: expected") as e:
+        load_fusion_config(bad)
+    assert "\n" not in str(e.value)
     for sp in ("[2.0, 0.5]", "[-1.0, 2.0]", "[1.1, 2.0]"):  # s_p = 1 must stay admissible
         bad.write_text(f"scale: {{sp_range: {sp}}}\n")
         with pytest.raises(ConfigError, match="sp_range"):

@@ -30,7 +30,7 @@ import torch
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
 from sonar_mast3r.acoustic.preprocess import PreprocessConfig
-from sonar_mast3r.errors import ConfigError, DatasetError, validation_problems
+from sonar_mast3r.errors import ConfigError, DatasetError, validation_problems, yaml_problem
 from sonar_mast3r.io.dataset import AcousticPass
 from sonar_mast3r.io.grid import OccupancyGrid
 from sonar_mast3r.io.poses import validate_pose
@@ -100,7 +100,7 @@ class CarveConfig(BaseModel):
                 raise ConfigError(f"{path}: expected a mapping, got {type(raw).__name__}")
             return cls.model_validate(raw)
         except yaml.YAMLError as exc:
-            raise ConfigError(f"{path}: not valid YAML: {exc}") from None
+            raise ConfigError(f"{path}: not valid YAML: {yaml_problem(exc)}") from None
         except ValidationError as exc:
             raise ConfigError(
                 f"{path}: invalid acoustic config: {validation_problems(exc)}"

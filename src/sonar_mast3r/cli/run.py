@@ -102,8 +102,8 @@ def execute(
     ds = load_dataset(dataset)
     if ds.optical is None or not ds.optical.frames:
         raise DatasetError(dataset, "no camera frames (optical pass) to fuse")
+    model = build_backend(backend, checkpoint, dev, stereo_config)  # its config errors first
     grid = acoustic_grid(ds, acoustic, dev, progress)
-    model = build_backend(backend, checkpoint, dev, stereo_config)
     observer = None
     if viz:
         from sonar_mast3r.viz.rerun import RerunObserver

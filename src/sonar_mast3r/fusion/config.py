@@ -15,7 +15,7 @@ from typing import TYPE_CHECKING, Any, Literal
 import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
-from sonar_mast3r.errors import ConfigError, validation_problems
+from sonar_mast3r.errors import ConfigError, validation_problems, yaml_problem
 from sonar_mast3r.fusion.refine import DepthRefineConfig
 from sonar_mast3r.optical.rectify import RectifyConfig
 
@@ -269,7 +269,7 @@ def _read_yaml(path: Path, depth: int = 0) -> dict:
     try:
         data = yaml.safe_load(path.read_text()) or {}
     except yaml.YAMLError as exc:
-        raise ConfigError(f"{path}: not valid YAML: {exc}") from None
+        raise ConfigError(f"{path}: not valid YAML: {yaml_problem(exc)}") from None
     if not isinstance(data, dict):
         raise ConfigError(f"{path}: expected a mapping at the top level")
     parent = data.pop("inherit", None)

@@ -37,7 +37,7 @@ from typing import Annotated, Any
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
-from sonar_mast3r.errors import ConfigError, DatasetError, validation_problems
+from sonar_mast3r.errors import ConfigError, DatasetError, validation_problems, yaml_problem
 from sonar_mast3r.io.camera import CameraFrame, PinholeCamera
 from sonar_mast3r.io.dataset import AcousticPass, Calibration, Dataset, OpticalPass
 from sonar_mast3r.io.images import parallel_map, read_gray, read_rgb
@@ -167,7 +167,7 @@ def load_sidecar(path: str | Path | None) -> OasisSidecar:
     try:
         raw = yaml.safe_load(path.read_text(encoding="utf-8"))
     except (yaml.YAMLError, UnicodeDecodeError) as exc:
-        raise ConfigError(f"{path}: not valid YAML: {exc}") from None
+        raise ConfigError(f"{path}: not valid YAML: {yaml_problem(exc)}") from None
     if raw is None:
         raw = {}
     if not isinstance(raw, dict):

@@ -47,7 +47,7 @@ from pydantic import (
     model_validator,
 )
 
-from sonar_mast3r.errors import ConfigError, validation_problems
+from sonar_mast3r.errors import ConfigError, validation_problems, yaml_problem
 from sonar_mast3r.models.base import EncodedImage, PairPrediction, PointmapModel
 from sonar_mast3r.runtime import resolve_device
 
@@ -173,8 +173,10 @@ def load_stereo_config(path: str | Path | None = None) -> StereoConfig:
         path = preset
     try:
         data = yaml.safe_load(path.read_text()) or {}
-    except (OSError, yaml.YAMLError) as exc:
+    except OSError as exc:
         raise ConfigError(f"{path}: cannot read stereo config: {exc}") from exc
+    except yaml.YAMLError as exc:
+        raise ConfigError(f"{path}: not valid YAML: {yaml_problem(exc)}") from None
     if not isinstance(data, dict):
         raise ConfigError(f"{path}: stereo config must be a mapping of option: value")
     try:

@@ -13,7 +13,7 @@ from typing import Literal
 import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
 
-from sonar_mast3r.errors import ConfigError
+from sonar_mast3r.errors import ConfigError, yaml_problem
 
 #: Turbidity of the paper's eight recordings A..H in NTU (A is "< 0.5"; we use 0.5).
 PRESET_NTU: dict[str, float] = {
@@ -343,7 +343,7 @@ def load_config(path: str | Path | None = None, **overrides: object) -> SimConfi
     try:
         data = yaml.safe_load(text) or {}
     except yaml.YAMLError as exc:
-        raise ConfigError(f"{source}: not valid YAML: {exc}") from None
+        raise ConfigError(f"{source}: not valid YAML: {yaml_problem(exc)}") from None
     if not isinstance(data, dict):
         raise ConfigError(f"{source}: expected a mapping at the top level")
     cfg = _validate(data, source)
