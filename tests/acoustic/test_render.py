@@ -293,13 +293,25 @@ def test_ray_leaving_the_grid_on_a_voxel_plane_and_max_range_at_a_sample():
         render_depth(g, cam, down)
 
 
-def test_far_from_the_world_origin_renders_alike():
-    """World coordinates of 10 km (a survey datum): the same depths as near the origin."""
-    grid, _ = plane_grid()
+@pytest.mark.parametrize("offset", [1.0e4, 5.0e6])  # km offsets, and a UTM northing
+def test_far_from_the_world_origin_renders_alike(offset):
+    """World coordinates of a survey datum: the same depths as near the origin, on the voxel
+    lattice, sub-voxel and on the ratio surface."""
+    from sonar_mast3r.acoustic.surface import RatioSurfaceRenderer
+
+    slab, _ = plane_grid()
+    obs = np.full(slab.shape, 10, np.int32)  # counts, which the ratio surface needs
+    grid = OccupancyGrid(slab.occupied, slab.origin, V, obs, 10 * slab.occupied.astype(np.int32))
     T = looking_down(0.62)
-    near = render_depth(grid, PINHOLE, T).numpy()
-    off = np.array([1.0e4, -2.0e4, 1.0e4])
-    far_grid = OccupancyGrid(grid.occupied, grid.origin + off, V)
+    off = np.array([offset, -offset, offset])
+    far_grid = OccupancyGrid(grid.occupied, grid.origin + off, V, grid.obs_count, grid.occ_count)
     T_far = T.copy()
     T_far[:3, 3] += off
-    np.testing.assert_allclose(render_depth(far_grid, PINHOLE, T_far).numpy(), near, atol=1e-5)
+    for sub in (False, True):
+        near = render_depth(grid, PINHOLE, T, subvoxel=sub).numpy()
+        far = render_depth(far_grid, PINHOLE, T_far, subvoxel=sub).numpy()
+        np.testing.assert_allclose(far, near, atol=1e-4)
+    near = RatioSurfaceRenderer(grid, PINHOLE).render(T).numpy()
+    far = RatioSurfaceRenderer(far_grid, PINHOLE).render(T_far).numpy()
+    assert np.isfinite(near).mean() > 0.5
+    np.testing.assert_allclose(far, near, atol=1e-4)

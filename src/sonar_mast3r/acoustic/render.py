@@ -280,7 +280,7 @@ class DepthRenderer:
                 if sel.numel():
                     if d_world is None:
                         d_world = self._world_rays(R)
-                    os_ = o_world.float()[sel // n]
+                    os_ = (o_world - self.origin).float()[sel // n]  # grid-relative
                     ds = d_world.reshape(3, -1).index_select(1, sel).T
                     out[sel] = self._refine(os_, ds, out[sel])
             if z_depth:
@@ -552,8 +552,8 @@ class DepthRenderer:
         _, Y, Z = self.shape
         dims = torch.as_tensor(self.shape, device=self.device)
         t0 = t1 - v
-        q0 = (os_ + t0[:, None] * ds - self.origin) / v
-        q1 = (os_ + t1[:, None] * ds - self.origin) / v
+        q0 = (os_ + t0[:, None] * ds) / v  # os_: camera centres relative to the grid origin
+        q1 = (os_ + t1[:, None] * ds) / v
         # grid plane between q0 and q1 on each axis (if any): t of crossing, else t1
         lo, hi = torch.minimum(q0, q1), torch.maximum(q0, q1)
         plane = torch.floor(hi)
@@ -564,7 +564,7 @@ class DepthRenderer:
         starts, ends = events[:, :-1], events[:, 1:]
         mid = 0.5 * (starts + ends)
         pts = os_[:, None, :] + mid[..., None] * ds[:, None, :]
-        ijk = torch.floor((pts - self.origin) / v).to(torch.int64)
+        ijk = torch.floor(pts / v).to(torch.int64)
         inside = ((ijk >= 0) & (ijk < dims)).all(-1)
         ijk = torch.minimum(ijk.clamp_min(0), dims - 1)
         flat = (ijk[..., 0] * Y + ijk[..., 1]) * Z + ijk[..., 2]

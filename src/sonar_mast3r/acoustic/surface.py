@@ -79,7 +79,7 @@ class RatioSurfaceRenderer:
         self.level = float(level)
         self.device = resolve_device(device)
         self.voxel = float(grid.voxel_size)
-        self.origin = torch.as_tensor(np.asarray(grid.origin), dtype=torch.float32).to(self.device)
+        self.origin = torch.as_tensor(np.asarray(grid.origin, dtype=np.float64), device=self.device)
         ratio = occupancy_ratio(grid)
         self.shape = ratio.shape
         # (1, 1, X, Y, Z): grid_sample's (D, H, W) = our (X, Y, Z), coordinates given as (z, y, x)
@@ -95,8 +95,8 @@ class RatioSurfaceRenderer:
         self._steps = torch.linspace(0.0, window * self.voxel, samples, device=self.device)
 
     def _sample(self, P: torch.Tensor) -> torch.Tensor:
-        """Trilinear ratio at world points (N, S, 3); 0 outside the grid."""
-        c = (P - self.origin) / self.voxel - 0.5  # voxel-centre coordinates
+        """Trilinear ratio at points (N, S, 3) relative to the grid origin; 0 outside."""
+        c = P / self.voxel - 0.5  # voxel-centre coordinates
         size = torch.tensor(self.shape, dtype=c.dtype, device=c.device)
         g = 2.0 * c / (size - 1.0).clamp_min(1.0) - 1.0
         g = g.flip(-1)[None, :, :, None]  # (1, N, S, 1, 3) as (z, y, x)
@@ -121,7 +121,10 @@ class RatioSurfaceRenderer:
             return out.reshape(H, W)
         d = self._rays[sel] @ T[:3, :3].float().T  # (N, 3) world directions
         t = t0[sel].clamp_min(0.0)[:, None] + self._steps  # (N, S)
-        P = T[:3, 3].float() + t[..., None] * d[:, None, :]
+        # relative to the grid origin, subtracted in float64: float32 world coordinates of a
+        # survey datum (1e5-1e6 m) would lose the voxel
+        o = (T[:3, 3] - self.origin).float()
+        P = o + t[..., None] * d[:, None, :]
         v = self._sample(P)
         above = v >= self.level
         hit = above.any(1)
