@@ -135,7 +135,6 @@ def run_turbidity_benchmark(cfg: BenchmarkConfig, out: str | Path) -> list[Row]:
         carve_config,
         check_fusion_config,
         check_stereo_config,
-        default_fusion_preset,
         fusion_config_file,
         make_backend,
         run_fusion,
@@ -158,7 +157,8 @@ def run_turbidity_benchmark(cfg: BenchmarkConfig, out: str | Path) -> list[Row]:
     console = Console()
     out = Path(out)
     check_stereo_config(cfg.backend, cfg.stereo_config)
-    fusion_preset = cfg.fusion_preset or default_fusion_preset(cfg.backend)
+    recorded = effective_config(cfg)  # what turbidity.json says was run
+    fusion_preset = recorded.fusion_preset
     check_fusion_config(fusion_preset)
     device = resolve_device(cfg.device)  # a bad device fails before anything is written
     out.mkdir(parents=True, exist_ok=True)
@@ -176,7 +176,6 @@ def run_turbidity_benchmark(cfg: BenchmarkConfig, out: str | Path) -> list[Row]:
                 "timing.rate_hz": cfg.camera_rate_hz,
             },
         )
-    recorded = effective_config(cfg)  # what turbidity.json says was run
     console.rule(f"[bold]simulating presets {''.join(cfg.presets)}")
     t0 = time.perf_counter()
     datasets = simulate_turbidity_sweep(
