@@ -412,3 +412,47 @@ def test_cli_import_writes_native(tmp_path, capsys):
     with pytest.raises(SystemExit) as exc:  # typed error -> exit 2, not a traceback
         main(["import", str(tmp_path / "missing.bag"), "--out", str(tmp_path / "x")])
     assert exc.value.code == 2
+
+
+def test_cli_max_frames_on_ros_recordings(bag, tmp_path):
+    """``info`` / ``convert`` / ``acoustic --max-frames`` select frames of a ROS recording too
+    (they used to read all of them), and 0 frames is a clear error there."""
+    import json
+
+    from typer.testing import CliRunner
+
+    from sonar_mast3r.cli.main import build_app
+    from sonar_mast3r.errors import ConfigError
+    from sonar_mast3r.io.loader import reader_options
+    from sonar_mast3r.io.native import read_native
+
+    truth = bag(storage="mcap")
+    app = build_app()
+    res = CliRunner().invoke(app, ["info", str(truth.path), "--json", "--max-frames", "2"])
+    assert res.exit_code == 0, res.output
+    s = json.loads(res.output)
+    assert s["acoustic"]["frames"] == 2 and s["optical"]["frames"] == 2
+    out = tmp_path / "two"
+    res = CliRunner().invoke(
+        app, ["convert", str(truth.path), "--out", str(out), "--max-frames", "3"]
+    )
+    assert res.exit_code == 0, res.output
+    small = read_native(out)
+    assert len(small.acoustic.frames) == 3 and len(small.optical.frames) == 3
+    # the first three of each sensor, exactly
+    np.testing.assert_allclose(small.acoustic.timestamps(), truth.sonar_t[:3], atol=1e-9)
+    np.testing.assert_allclose(small.optical.timestamps(), truth.camera_t[:3], atol=1e-9)
+    np.testing.assert_array_equal(small.acoustic.frames[2].image, truth.sonar_images[2])
+    res = CliRunner().invoke(app, ["info", str(truth.path), "--max-frames", "0"])
+    assert isinstance(res.exception, ConfigError) and "--list" in str(res.exception)
+    # the acoustic stage reads no camera frames, the depth renderer no sonar frames
+    assert reader_options("ros", camera=False) == {"skip_camera": True}
+    assert reader_options("ros", sonar=False) == {"skip_sonar": True}
+    assert reader_options("oasis", sonar=False, camera=False) == {
+        "load_camera": False,
+        "max_frames": 1,
+    }
+    ds = read_recording(truth.path, **reader_options("ros", max_frames=4, camera=False))
+    assert len(ds.acoustic.frames) == 4 and ds.optical is None
+    with pytest.raises(ConfigError, match=">= 0"):
+        reader_options("native", max_frames=-1)

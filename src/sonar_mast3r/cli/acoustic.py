@@ -59,7 +59,7 @@ def acoustic(
     from sonar_mast3r.acoustic.mesh import MESH_FORMATS, export_mesh, grid_to_mesh
     from sonar_mast3r.errors import ConfigError, DatasetError
     from sonar_mast3r.io.atomic import check_output_dir, write_json
-    from sonar_mast3r.io.loader import detect_layout, load_dataset
+    from sonar_mast3r.io.loader import detect_layout, load_dataset, reader_options
     from sonar_mast3r.runtime import resolve_device
 
     if mode is not None and mode not in ("exact", "reference"):
@@ -72,16 +72,10 @@ def acoustic(
     if device is not None:
         resolve_device(device)
     layout = detect_layout(dataset)
-    kwargs: dict[str, Any] = {}
-    if layout == "oasis":
-        kwargs["load_camera"] = False
-    if max_frames is not None and layout in ("oasis", "native"):
-        kwargs["max_frames"] = max_frames
+    kwargs = reader_options(layout, max_frames=max_frames, camera=False)
     ds = load_dataset(dataset, progress=True, **kwargs)
     if ds.acoustic is None or not ds.acoustic.frames:
         raise DatasetError(dataset, "the dataset has no acoustic pass (sonar frames) to carve")
-    if max_frames is not None:  # the readers that cannot stop early (ROS bags) read them all
-        ds.acoustic.frames = ds.acoustic.frames[:max_frames]
     overrides: dict[str, Any] = {}
     if file_cfg is not None:  # file values override the dataset's published parameters
         overrides.update(file_cfg.model_dump(exclude_unset=True))
@@ -135,11 +129,11 @@ def render_depth_cmd(
     from sonar_mast3r.errors import DatasetError
     from sonar_mast3r.io.atomic import check_output_dir, write_json
     from sonar_mast3r.io.grid import OccupancyGrid
-    from sonar_mast3r.io.loader import detect_layout, load_dataset
+    from sonar_mast3r.io.loader import detect_layout, load_dataset, reader_options
 
     check_output_dir(out)
     grid = OccupancyGrid.load(acoustic_dir)
-    kwargs = {"max_frames": 1} if detect_layout(dataset) == "oasis" else {}  # sonar not needed
+    kwargs = reader_options(detect_layout(dataset), sonar=False)  # the grid replaces the sonar
     ds = load_dataset(dataset, progress=True, **kwargs)
     if ds.optical is None or not ds.optical.frames:
         raise DatasetError(dataset, "the dataset has no optical pass (camera frames) to render")

@@ -32,8 +32,8 @@ def info(
     max_frames: int | None = typer.Option(
         None,
         min=0,
-        help="Native datasets: read only the first N frames of each pass; OASIS: of the "
-        "sonar pass (its few camera frames are all read).",
+        help="Read only the first N frames of each sensor (OASIS: of the sonar pass, its few "
+        "camera frames are all read; ROS: N >= 1).",
     ),
 ) -> None:
     """Summarise a dataset: frames, sonar, camera, time span, trajectory, ground truth.
@@ -44,13 +44,11 @@ def info(
     """
     from rich.console import Console
 
-    from sonar_mast3r.io.loader import detect_layout, load_dataset
+    from sonar_mast3r.io.loader import detect_layout, load_dataset, reader_options
     from sonar_mast3r.io.summary import summarize
 
     layout = detect_layout(dataset)
-    kwargs: dict[str, Any] = {}
-    if max_frames is not None and layout in ("oasis", "native"):
-        kwargs["max_frames"] = max_frames
+    kwargs = reader_options(layout, max_frames=max_frames)
     ds = load_dataset(dataset, progress=not as_json, **kwargs)
     summary = summarize(ds, layout)
     if as_json:
@@ -104,8 +102,8 @@ def convert(
     max_frames: int | None = typer.Option(
         None,
         min=0,
-        help="Native datasets: keep only the first N frames of each pass; OASIS: of the "
-        "sonar pass (its few camera frames are all kept).",
+        help="Keep only the first N frames of each sensor (OASIS: of the sonar pass, its few "
+        "camera frames are all kept; ROS: N >= 1).",
     ),
 ) -> None:
     """Convert a dataset of any layout (e.g. an OASIS folder) to the native format.
@@ -116,14 +114,12 @@ def convert(
     """
     from rich.console import Console
 
-    from sonar_mast3r.io.loader import detect_layout, load_dataset
+    from sonar_mast3r.io.loader import detect_layout, load_dataset, reader_options
     from sonar_mast3r.io.native import check_target, write_native
 
     check_target(out, overwrite)  # before the read, not after it
     layout = detect_layout(dataset)
-    kwargs: dict[str, Any] = {}
-    if max_frames is not None and layout in ("oasis", "native"):
-        kwargs["max_frames"] = max_frames
+    kwargs = reader_options(layout, max_frames=max_frames)
     ds = load_dataset(dataset, progress=True, **kwargs)
     write_native(ds, out, overwrite=overwrite, image_format="jpg" if jpg else "png", progress=True)
     n_s = len(ds.acoustic.frames) if ds.acoustic else 0

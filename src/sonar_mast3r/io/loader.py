@@ -14,7 +14,7 @@ import importlib
 from pathlib import Path
 from typing import Any, Literal
 
-from sonar_mast3r.errors import DatasetError, RecordingError
+from sonar_mast3r.errors import ConfigError, DatasetError, RecordingError
 from sonar_mast3r.io.dataset import Dataset
 
 DatasetKind = Literal["native", "oasis", "ros"]
@@ -96,6 +96,52 @@ def load_dataset(path: str | Path, *, progress: bool = False, **kwargs: Any) -> 
             progress=lambda done, total: bar.update(task, completed=done, total=total),
             **kwargs,
         )
+
+
+def reader_options(
+    layout: DatasetKind,
+    *,
+    max_frames: int | None = None,
+    camera: bool = True,
+    sonar: bool = True,
+) -> dict[str, Any]:
+    """The reader keywords for ``layout`` that give the same selection in every layout.
+
+    Args:
+        layout: from :func:`detect_layout`.
+        max_frames: read at most this many frames of each sensor (None: all). Native folders
+            and OASIS sonar passes stop reading there; ROS recordings decode no more than N
+            frames per sensor (every message is still scanned). OASIS camera frames (a few)
+            are all read.
+        camera: ``False`` leaves the camera frames out where the reader can skip them (OASIS
+            and ROS); native datasets are read whole.
+        sonar: ``False`` leaves the sonar frames out of ROS recordings and reads one of an
+            OASIS sonar pass (its camera poses come with the folder, not the sonar).
+
+    Raises :class:`ConfigError` for ``max_frames < 0``, or ``0`` on a ROS recording (its
+    reader needs at least one frame per sensor; ``sonar-mast3r import SOURCE --list`` shows
+    what a recording holds without decoding it).
+    """
+    kwargs: dict[str, Any] = {}
+    if max_frames is not None:
+        if max_frames < 0:
+            raise ConfigError(f"max_frames must be >= 0, got {max_frames}")
+        if layout == "ros" and max_frames == 0:
+            raise ConfigError(
+                "max_frames 0 is not supported for ROS recordings (the reader keeps at least "
+                "one frame per sensor); `sonar-mast3r import SOURCE --list` lists a "
+                "recording's topics without decoding them"
+            )
+        kwargs["max_frames"] = max_frames
+    if not camera and layout == "oasis":
+        kwargs["load_camera"] = False
+    if not camera and layout == "ros":
+        kwargs["skip_camera"] = True
+    if not sonar and layout == "oasis":
+        kwargs["max_frames"] = min(kwargs.get("max_frames", 1), 1)
+    if not sonar and layout == "ros":
+        kwargs["skip_sonar"] = True
+    return kwargs
 
 
 def _read_ros(path: Path, **kwargs: Any) -> Dataset:
