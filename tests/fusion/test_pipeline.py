@@ -234,3 +234,49 @@ def test_acoustic_keyframe_scale_anchors_every_keyframe_on_the_sonar() -> None:
     ref, _ = build()
     run_offline(ref, ds.optical.frames)
     assert any(k.s_p != 1.0 for k in ref.map.keyframes[1:])  # refined: the chain's s_p
+
+
+class _BlindDepth:
+    """Test double: the acoustic depth with no valid pixel for the calls in ``blind`` (the
+    camera looking past the sonar's map), so those frames have no acoustic scale."""
+
+    def __init__(self, inner, blind: set[int]) -> None:
+        self.inner, self.blind, self.calls = inner, blind, 0
+
+    def __call__(self, camera, T_WC):
+        depth = self.inner(camera, T_WC)
+        i, self.calls = self.calls, self.calls + 1
+        return torch.full_like(depth, float("nan")) if i in self.blind else depth
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_frames_without_acoustic_scale_take_it_from_the_keyframe(seed) -> None:
+    """A reused s_m belongs to another pair (the double draws each pair's scale at random):
+    s_p against the metric keyframe must then carry the whole correction, beyond sp_range,
+    and a frame that neither the sonar nor the keyframe scaled is not fused at all."""
+    blind = set(range(6, 12))
+    pipe, ds = build(seed=seed)
+    pipe.acoustic_depth = _BlindDepth(pipe.acoustic_depth, blind)
+    res = run_offline(pipe, ds.optical.frames)
+    lo, hi = pipe.config.scale.sp_range
+    sp = [r.s_p for r in res if r.index in blind]
+    assert all(r.note and "previous s_m" in r.note for r in res if r.index in blind)
+    assert any(not lo <= v <= hi for v in sp), sp  # the double's scales need it
+    err = keyframe_errors(pipe, ds)
+    assert np.all(np.abs(err["ratio"] - 1) < 0.02), err["ratio"]
+
+    cfg = small_config(scale={"min_matches": 10**7})  # no refinement: nothing verifies them
+    pipe, ds = build(config=cfg, seed=seed)
+    pipe.acoustic_depth = _BlindDepth(pipe.acoustic_depth, blind)
+    res = run_offline(pipe, ds.optical.frames)
+    assert all(r.mode == "dropped" for r in res if r.index in blind)
+    assert all(k.frame_index not in blind for k in pipe.map.keyframes)
+    err = keyframe_errors(pipe, ds)
+    assert np.all(np.abs(err["ratio"] - 1) < 0.02), err["ratio"]
+    # a metric backend (scale 1 by construction) may reuse s_m: the frames are still fused
+    pipe, ds = build(config=cfg, seed=seed)
+    pipe.model.scale_range, pipe.model.metric = (1.0, 1.0), True
+    pipe.acoustic_depth = _BlindDepth(pipe.acoustic_depth, blind)
+    res = run_offline(pipe, ds.optical.frames)
+    assert not any(r.mode == "dropped" for r in res if r.index in blind)
+    assert np.all(np.abs(keyframe_errors(pipe, ds)["ratio"] - 1) < 0.02)

@@ -518,7 +518,8 @@ class Pipeline:
         r.alpha_match, r.alpha_unique = a_match, a_unique
         q = self.query_idx
         T_kf = invert_pose(ref.T_WC) @ T_Wf
-        s_p = 1.0
+        scale_known = ok or self.model.metric
+        s_p, refined = 1.0, False
         n_omega = int(omega.sum())
         sc = self.config.scale
         if n_omega >= sc.min_matches:
@@ -529,17 +530,30 @@ class Pipeline:
                 mode=sc.refine_mode,
                 estimator=sc.refine_estimator,
             )
-            if math.isfinite(cand) and sc.sp_range[0] <= cand <= sc.sp_range[1]:
-                s_p = cand
+            # A reused s_m belongs to another pair: unless the backend is metric, s_p then
+            # carries the whole correction, and sp_range (meant for a verified s_m) is moot.
+            admissible = sc.sp_range[0] <= cand <= sc.sp_range[1] if scale_known else cand > 0
+            if math.isfinite(cand) and admissible:
+                s_p, refined = cand, True
         r.s_p = s_p
         s = s_p  # X_ff, X_kf already carry s_m
         timer.lap("match")
+        if not (scale_known or refined):
+            # Neither the sonar nor the keyframe verified this pair's scale: fusing it, or
+            # keeping it as a keyframe or recovery reference, would carry an arbitrary scale.
+            r.mode = "dropped"
+            r.note = "no acoustic scale and no scale refinement: not fused"
+            if a_match < th.tau_r:
+                self.mode = "recovery"
+            timer.lap("fuse")
+            return r
         info.X_f, info.C_f = s * X_ff, C_ff
         info.matches_ref, info.matches_frame = q[omega], idx[omega]
         info.reference_image = ref.image
         # The frame's own pointmap, as it would start a keyframe: refined to the reference's
         # scale (a chain), or the acoustic scale alone (keyframes.keyframe_scale).
-        s_own = s if self.config.keyframes.keyframe_scale == "refined" else 1.0
+        # Without an acoustic scale the refinement is the only metric anchor.
+        s_own = s if self.config.keyframes.keyframe_scale == "refined" or not scale_known else 1.0
         state = FrameState(
             frame.index,
             float(frame.timestamp),

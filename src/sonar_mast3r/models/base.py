@@ -72,6 +72,10 @@ class PointmapModel(abc.ABC):
     desc_dim: int = 24
     #: True when the backend needs ``T_ij`` and ``K`` (a classical backend).
     needs_pose: bool = False
+    #: True when the pointmaps are metric by construction (triangulated over the known
+    #: baseline): a pair without an acoustic scale may then reuse the last one. MASt3R's
+    #: scale differs per pair, so the fusion must verify it against the keyframe instead.
+    metric: bool = False
     #: Image width and height must be multiples of this (a ViT's patch size).
     size_multiple: int = 1
 

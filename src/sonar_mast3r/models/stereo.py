@@ -714,6 +714,7 @@ class StereoModel(PointmapModel):
 
     name = "stereo"
     needs_pose = True
+    metric = True
 
     def __init__(
         self, config: StereoConfig | None = None, device: torch.device | str | None = "cpu"
