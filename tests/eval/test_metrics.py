@@ -125,3 +125,26 @@ def test_surface_tree_gives_exact_distances():
     q = np.c_[rng.uniform(-0.6, 0.6, (2000, 2)), rng.uniform(-0.3, 0.3, 2000)]
     d_ref = cKDTree(plane).query(q)[0]
     np.testing.assert_array_equal(surface_tree(plane).query(q)[0], d_ref)
+
+
+def test_distance_stats_and_fscore_on_a_hand_computed_case():
+    """Two reconstructed points against four GT samples, two of them observed: every figure
+    follows from the definitions (precision over points, recall over observed samples,
+    F = 2PR / (P + R) from the observed recall, RMSE and p90 of the distances)."""
+    from sonar_mast3r.eval.metrics import DistanceStats
+
+    s = DistanceStats.of(np.array([0.0, 3.0, 4.0]))
+    assert (s.mean, s.median, s.count) == (pytest.approx(7 / 3), 3.0, 3)
+    assert s.rmse == pytest.approx(np.sqrt(25 / 3)) and s.p90 == pytest.approx(3.8)
+    gt = np.array([[0, 0, 0], [1, 0, 0], [5, 0, 0], [6, 0, 0]], dtype=float)
+    seen = np.array([True, True, False, False])
+    rec = np.array([[0, 0, 0.005], [1, 0, 0.03]])
+    m = surface_metrics(rec, gt, (0.01, 0.05), observed=seen)
+    assert m.accuracy.mean == pytest.approx(0.0175)
+    assert m.accuracy.rmse == pytest.approx(np.sqrt((0.005**2 + 0.03**2) / 2))
+    assert m.completeness.mean == pytest.approx(0.0175) and m.n_gt_samples == 2
+    assert m.precision == {"1cm": 0.5, "5cm": 1.0}
+    assert m.recall == {"1cm": 0.5, "5cm": 1.0}
+    assert m.recall_whole == {"1cm": 0.25, "5cm": 0.5}
+    assert m.fscore == {"1cm": pytest.approx(0.5), "5cm": pytest.approx(1.0)}
+    assert m.chamfer_l1 == pytest.approx(0.0175)

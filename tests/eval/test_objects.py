@@ -143,3 +143,78 @@ def test_clearance_never_removes_the_object():
     thin = _box_truth("sheet", (0.3, 0.2, 0.012))
     assert floor_clearance(thin, cfg, (0.0, 0.05, 1000)) == pytest.approx(0.01)
     assert floor_clearance(flat, ObjectSizeConfig(floor_noise_k=0), (0.0, 0.05, 1000)) == 0.01
+
+
+def _rot_z(deg: float) -> np.ndarray:
+    a = np.radians(deg)
+    return np.array([[np.cos(a), -np.sin(a), 0], [np.sin(a), np.cos(a), 0], [0, 0, 1.0]])
+
+
+def test_rotation_columns_are_the_box_axes():
+    """A thin 40 cm rod yawed 45 deg: its box (rotation columns = box axes in the world)
+    holds the rod's ends and not points along the mirrored yaw; the size is the rod's length
+    (a transposed rotation selects only the rod's middle: about 0.04 + 2 x 5 cm)."""
+    import trimesh
+
+    from sonar_mast3r.eval.objects import points_in_obb
+    from sonar_mast3r.io.dataset import ObjectTruth
+
+    R, c = _rot_z(45.0), np.array([0.0, 0.0, 0.2])
+    rod = ObjectTruth("rod", 0.40, "obb_max_extent", c, R, np.array([0.40, 0.04, 0.04]))
+    along = c + R @ np.array([0.19, 0.0, 0.0])
+    mirrored = c + R.T @ np.array([0.19, 0.0, 0.0])
+    assert points_in_obb(np.stack([along, mirrored]), rod, 0.0).tolist() == [True, False]
+    mesh = trimesh.creation.box(extents=(0.40, 0.04, 0.04))
+    T = np.eye(4)
+    T[:3, :3], T[:3, 3] = R, c
+    mesh.apply_transform(T)
+    pts = trimesh.sample.sample_surface(mesh, 40_000, seed=4)[0]
+    assert size_table(pts, [rod]).rows[0].measured == pytest.approx(0.40, rel=0.02)
+
+
+def test_diameter_is_the_median_over_slices():
+    """A 6 cm pipe, 30 cm long, with a 2 cm long 10 cm collar: the collar widens one or two
+    of the ~15 slices; the median slice width is still the pipe's 6 cm (a maximum or mean
+    would report the collar)."""
+    import trimesh
+
+    from sonar_mast3r.io.dataset import ObjectTruth
+
+    def lying(radius, length, x):
+        m = trimesh.creation.cylinder(radius=radius, height=length, sections=96)
+        T = np.eye(4)
+        T[:3, :3] = [[0, 0, 1], [0, 1, 0], [-1, 0, 0]]  # cylinder axis -> world x
+        T[:3, 3] = (x, 0.0, 0.2)
+        m.apply_transform(T)
+        return m
+
+    pipe, collar = lying(0.03, 0.30, 0.0), lying(0.05, 0.02, 0.05)
+    pts = np.vstack(
+        [
+            trimesh.sample.sample_surface(pipe, 60_000, seed=5)[0],
+            trimesh.sample.sample_surface(collar, 8_000, seed=6)[0],
+        ]
+    )
+    obj = ObjectTruth(
+        "pipe", 0.06, "diameter", np.array([0.0, 0.0, 0.2]), np.eye(3), np.array([0.3, 0.1, 0.1])
+    )
+    assert size_table(pts, [obj]).rows[0].measured == pytest.approx(0.06, rel=0.03)
+
+
+def test_floor_ring_leaves_out_other_objects():
+    """The floor ring of object A reaches into neighbour B's box: B's points there are not
+    floor. The floor is at z = 0 +- 1 mm; B's face points (up to 12 cm high) must not enter
+    the count, the offset or the sigma."""
+    from sonar_mast3r.eval.objects import floor_noise
+
+    rng = np.random.default_rng(8)
+    a = _box_truth("a", (0.20, 0.10, 0.06), (0.0, 0.0, 0.03))
+    b = _box_truth("b", (0.20, 0.20, 0.12), (0.33, 0.0, 0.06))
+    # floor in A's ring on its -x side (x in -0.25 .. -0.15), far from B
+    n = 400
+    floor = np.c_[rng.uniform(-0.25, -0.151, n), rng.uniform(-0.2, 0.2, n), rng.normal(0, 1e-3, n)]
+    # B's -x face at x = 0.23: inside A's ring (|x| < 0.25) and inside B's inflated box
+    face = np.c_[np.full(600, 0.23), rng.uniform(-0.1, 0.1, 600), rng.uniform(0, 0.12, 600)]
+    mu, sigma, count = floor_noise(np.vstack([floor, face]), a, [a, b], ObjectSizeConfig())
+    assert count == n
+    assert abs(mu) < 5e-4 and sigma == pytest.approx(1e-3, rel=0.2)

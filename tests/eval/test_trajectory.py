@@ -80,3 +80,36 @@ def test_interpolation_midpoint():
     assert valid.tolist() == [True, False]
     assert np.allclose(out[0, :3, 3], [0.5, 0, 0])
     assert np.allclose(Rotation.from_matrix(out[0, :3, :3]).as_rotvec(), [0, 0, np.pi / 4])
+
+
+def test_umeyama_returns_a_rotation_for_mirrored_points():
+    """When the best orthogonal fit is a reflection (dst = src mirrored in z), Umeyama's sign
+    correction still gives a proper rotation (det +1)."""
+    rng = np.random.default_rng(4)
+    src = rng.normal(size=(40, 3)) * [1.0, 0.6, 0.3]
+    dst = src * [1.0, 1.0, -1.0]
+    for with_scale in (True, False):
+        _, R, _ = umeyama(src, dst, with_scale=with_scale)
+        assert np.linalg.det(R) == pytest.approx(1.0)
+
+
+def test_two_poses_are_translated_onto_the_reference():
+    """Fewer than 3 poses: sim3/se3 alignment is a translation only, est + (mean ref - mean est)."""
+    T_ref = _traj(2, 5)
+    T_est = T_ref.copy()
+    T_est[:, :3, 3] += [0.3, -0.2, 0.1]
+    m, S = trajectory_errors(T_est, T_ref, "sim3")
+    assert m.ate_rmse < 1e-12 and np.allclose(S[:3, 3], [-0.3, 0.2, -0.1])
+
+
+def test_rotation_errors_of_one_turned_pose():
+    """One pose of 10 turned by 2 deg about its z axis, no alignment: rotation ATE
+    sqrt(2² / 10) deg; the two relative motions through it are off by 2 deg each, so the
+    rotation RPE is sqrt(2 · 2² / 9) deg; positions are untouched."""
+    T_ref = _traj(10, 6)
+    T_est = T_ref.copy()
+    T_est[4, :3, :3] = T_est[4, :3, :3] @ Rotation.from_rotvec([0, 0, np.radians(2)]).as_matrix()
+    m, _ = trajectory_errors(T_est, T_ref, "none")
+    assert m.ate_rmse == 0.0
+    assert m.rot_rmse_deg == pytest.approx(np.sqrt(4 / 10), rel=1e-6)
+    assert m.rpe_rot_rmse_deg == pytest.approx(np.sqrt(8 / 9), rel=1e-6)

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import numpy as np
+import pytest
 import torch
 
 from sonar_mast3r.fusion import graph, sim3
@@ -146,3 +147,59 @@ def test_packed_float32_solve_matches_float64_and_unpacked_blocks() -> None:
     )
     assert torch.allclose(Hp, Hu, rtol=1e-9) and torch.allclose(gp, gu, rtol=1e-9, atol=1e-9)
     assert torch.allclose(cp, cu, rtol=1e-9)
+
+
+def test_huber_gradient_and_cost_match_the_robust_objective() -> None:
+    """With the default Huber threshold the ray rows of these points are far outside it
+    (whitened errors ~100) and the distance rows inside: the returned cost is
+    Σ ρ(sw e) with ρ(x) = x²/2 (|x| <= k), k|x| − k²/2 (else), and the gradient is its
+    derivative w.r.t. a left update of T_b (finite differences of an independent ρ)."""
+    g = torch.Generator().manual_seed(4)
+    Ta = _perturbed(sim3.identity(), g, 0.3)
+    Tb = _perturbed(sim3.identity(), g, 0.3)
+    off = torch.tensor([0, 0, 2.0], dtype=torch.float64)
+    Xb = torch.randn(1, 6, 3, generator=g, dtype=torch.float64) + off
+    Xa = torch.randn(1, 6, 3, generator=g, dtype=torch.float64) + off
+    Q = torch.full((1, 6), 4.0)
+    ones = torch.ones(1, 6)
+    p = graph.GraphParams(Q_conf=0.0)
+    k = p.huber
+    sw = torch.tensor([2 / p.sigma_ray] * 3 + [2 / p.sigma_dist], dtype=torch.float64)
+
+    def robust_cost(Tb_):
+        P = sim3.act(sim3.relative(Ta, Tb_), Xb[0])
+        e = torch.cat(
+            (
+                P / P.norm(dim=-1, keepdim=True) - Xa[0] / Xa[0].norm(dim=-1, keepdim=True),
+                P.norm(dim=-1, keepdim=True) - Xa[0].norm(dim=-1, keepdim=True),
+            ),
+            -1,
+        )
+        x = (sw * e).abs()
+        return torch.where(x <= k, 0.5 * x**2, k * x - 0.5 * k**2).sum(), x
+
+    c0, x0 = robust_cost(Tb)
+    assert (x0[:, :3] > 10 * k).float().mean() > 0.5 and bool((x0[:, 3] < k).all())
+    _H, gvec, cost = graph.factor_linear_system(
+        Ta[None], Tb[None], Xa, Xb, ones, ones, ones.bool(), Q, p
+    )
+    assert float(cost[0]) == pytest.approx(float(c0), rel=1e-9)
+    g_b = sim3.adjoint_inv(Ta).T @ gvec[0]
+    h = 1e-7
+    num = torch.zeros(7, dtype=torch.float64)
+    for j in range(7):
+        d = torch.zeros(7, dtype=torch.float64)
+        d[j] = h
+        num[j] = (robust_cost(sim3.retr(Tb, d))[0] - robust_cost(sim3.retr(Tb, -d))[0]) / (2 * h)
+    assert torch.allclose(g_b, num, rtol=1e-4, atol=1e-3)
+
+
+def test_gate_needs_every_condition() -> None:
+    """Spec §8.4: valid ∧ Q > Q_conf ∧ C̄_a > C_conf ∧ C̄_b > C_conf, one failing rule per
+    point (the packed-solve test compares the packing with _gate itself)."""
+    p = graph.GraphParams(Q_conf=1.5, C_conf=1.0)
+    valid = torch.tensor([True, False, True, True, True])
+    Q = torch.tensor([2.0, 2.0, 1.5, 2.0, 2.0])
+    Ca = torch.tensor([2.0, 2.0, 2.0, 1.0, 2.0])
+    Cb = torch.tensor([2.0, 2.0, 2.0, 2.0, 0.5])
+    assert graph._gate(valid, Q, Ca, Cb, p).tolist() == [True, False, False, False, False]

@@ -125,3 +125,65 @@ def test_iter_proj_batched_equals_single() -> None:
         pb, cb = matching.iter_proj(rays[b : b + 1], tg[b : b + 1], p0[b : b + 1])
         assert torch.equal(conv[b], cb[0])
         assert torch.allclose(p[b][conv[b]], pb[0][cb[0]], atol=1e-4)
+
+
+def test_matches_must_be_3d_consistent() -> None:
+    """Same rays, different depths: the LM converges at the query's own pixel either way,
+    and the 3-D check (|X1[match] − X2| < dist_thresh = 0.1) alone decides validity: depth
+    x 1.05 (about 2 cm off here) passes, depth x 1.5 (about 20 cm) fails everywhere."""
+    _, X1, _, D1, _ = _pair()
+    params = matching.MatchingParams(radius=0)
+    args = (X1[None].float(),)
+    near = matching.match(*args, (1.05 * X1)[None].float(), D1[None], D1[None], params=params)
+    far = matching.match(*args, (1.5 * X1)[None].float(), D1[None], D1[None], params=params)
+    assert near.valid.float().mean() > 0.9
+    assert not far.valid.any()
+
+
+def test_integer_match_is_the_floor_of_the_converged_pixel() -> None:
+    """Upstream casts the converged float pixel to an integer by truncation: the match is
+    floor(u), floor(v) of the true projection (not the nearest pixel)."""
+    cam, X1, X2, D1, D2 = _pair()
+    H, W = cam.height, cam.width
+    params = matching.MatchingParams(radius=0)
+    res = matching.match(X1[None].float(), X2[None].float(), D1[None], D2[None], params=params)
+    uv, inside = cam.project(X2.reshape(-1, 3))
+    interior = (
+        inside & (uv[:, 0] > 1.5) & (uv[:, 0] < W - 2.5) & (uv[:, 1] > 1.5) & (uv[:, 1] < H - 2.5)
+    )
+    v = res.valid[0] & interior
+    lin = res.idx[0][v]
+    est = torch.stack((lin % W, lin // W), -1).double()
+    frac = uv[v] - est  # in [0, 1) per axis when est = floor(uv)
+    ok = ((frac > -0.02) & (frac < 1.02)).all(-1)
+    assert ok.float().mean() > 0.97
+
+
+def test_lm_converges_from_a_distant_start() -> None:
+    """Targets 6-9 pixels away from their start pixels converge within max_iter, also from a
+    heavily damped start (lambda_init 1e-2, some 25x the Gauss-Newton curvature ~1/f²): the
+    damping is divided by 10 after every accepted step, so it fades in a few steps."""
+    W, H = 64, 48
+    from sonar_mast3r.io import PinholeCamera
+
+    cam = PinholeCamera(W, H, 50.0, 50.0, (W - 1) / 2, (H - 1) / 2)
+    rays = cam.rays(dtype=torch.float64).float()[None]  # (1, H, W, 3)
+    g = torch.Generator().manual_seed(0)
+    n = 200
+    start = torch.stack(
+        (
+            torch.randint(12, W - 12, (n,), generator=g),
+            torch.randint(12, H - 12, (n,), generator=g),
+        ),
+        -1,
+    ).float()
+    shift = torch.tensor([6.3, -4.2]) + torch.rand(n, 2, generator=g) * torch.tensor([2.0, -2.0])
+    truth = start + shift
+    K = torch.tensor([[50.0, 0, (W - 1) / 2], [0, 50.0, (H - 1) / 2], [0, 0, 1]])
+    tg = torch.cat((truth, torch.ones(n, 1)), -1) @ torch.linalg.inv(K).T
+    tg = tg / tg.norm(dim=-1, keepdim=True)
+    for lam in (1e-8, 1e-2):
+        params = matching.MatchingParams(lambda_init=lam)
+        p, conv = matching.iter_proj(rays, tg[None], start[None], params)
+        assert conv.float().mean() > 0.95, lam
+        assert (p[0][conv[0]] - truth[conv[0]]).abs().max() < 0.1

@@ -78,3 +78,14 @@ def test_median_refinement_is_not_biased_by_depth_noise() -> None:
     w = torch.zeros(n, dtype=torch.float64)
     w[:400] = 1
     assert abs(scale.refine_scale(X_k2, X_f, T, weights=w, estimator="median") - 1.3) < 1e-9
+
+
+def test_depth_subset_drops_non_positive_depths_and_low_confidence() -> None:
+    """Ω_D' needs D_O > 0 and D_A > 0 (both finite) and C above its mean; NaN confidence
+    counts as 0. Hand-made pixels, one per rule."""
+    nan = float("nan")
+    D_O = torch.tensor([[1.0, 1.0, 1.0, 0.0, 1.0, 1.0, 1.0, 1.0]])
+    D_A = torch.tensor([[1.0, 0.0, -0.5, 1.0, nan, 1.0, 1.0, 2.0]])
+    C = torch.tensor([[3.0, 3.0, 3.0, 3.0, 3.0, 1.0, nan, 3.0]])  # finite mean 19 / 8 = 2.375
+    mask = scale.depth_subset(D_O, D_A, C)
+    assert mask.tolist() == [[True, False, False, False, False, False, False, True]]
