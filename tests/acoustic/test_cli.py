@@ -86,6 +86,19 @@ def test_render_depth_writes_16bit_and_colour(tmp_path, oasis_tank, carved):
     assert Image.open(tmp_path / "depth_0000_color.png").mode == "RGB"
     stats = json.loads((tmp_path / "depth_stats.json").read_text())
     assert len(stats["frames"]) == 4
+    # the PNG holds the renderer's depth at that pose, in millimetres (0 = no surface)
+    from sonar_mast3r.acoustic.render import DepthRenderer
+    from sonar_mast3r.io.oasis import read_oasis
+
+    optical = read_oasis(oasis_tank, max_frames=1).optical
+    frame, cam = optical.frames[0], optical.camera.scaled(80, 60)
+    want = DepthRenderer(OccupancyGrid.load(carved), cam).render(frame.pose, z_depth=False)
+    want = want.cpu().numpy()
+    got = np.asarray(png, dtype=np.float64)
+    hit = np.isfinite(want)
+    assert hit.mean() > 0.05 and stats["frames"][0]["valid_fraction"] == hit.mean()
+    np.testing.assert_array_equal(got[~hit], 0)
+    np.testing.assert_allclose(got[hit], np.round(want[hit] * 1000), atol=0.5)
 
 
 def test_bad_input_exit_code_2(tmp_path, oasis_tank):

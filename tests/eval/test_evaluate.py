@@ -166,7 +166,11 @@ def test_no_reconstruction_and_grid_only(tmp_path, toy_gt, prepared):
     OccupancyGrid(occ, np.array([-0.4, -0.6, -0.05]), 0.03).save(tmp_path / "occupancy.npz")
     res = evaluate_run(load_run(tmp_path), ds, prepared=prepared)
     assert not res.produced and res.occupancy_surface is not None
-    assert 0 < res.occupancy_surface.precision <= 1
+    # every voxel of this grid holds floor: all are right, and they are 100 of the 1343
+    # voxels the GT surface occupies at 3 cm
+    occ_m = res.occupancy_surface
+    assert occ_m.precision == 1.0 and occ_m.n_pred == 100
+    assert occ_m.recall == pytest.approx(100 / occ_m.n_ref) and occ_m.iou == occ_m.recall
     assert not any(r.detected for r in res.sizes.rows)
     res.write(tmp_path / "metrics.json")
     m = json.loads((tmp_path / "metrics.json").read_text())
@@ -175,3 +179,52 @@ def test_no_reconstruction_and_grid_only(tmp_path, toy_gt, prepared):
     from sonar_mast3r.eval.report import summary_markdown
 
     assert "occupancy grid only" in summary_markdown(res)
+
+
+def test_evaluate_command(tmp_path, toy_gt, toy_mesh):
+    """``sonar-mast3r evaluate``: the command's metrics.json is the API's result for the same
+    spacing, ``--align sim3`` undoes a scaled run, bad options fail before any work."""
+    from typer.testing import CliRunner
+
+    from sonar_mast3r.cli.main import build_app
+    from sonar_mast3r.errors import ConfigError
+    from sonar_mast3r.io.native import write_native
+
+    root = write_native(_dataset(toy_gt, tmp_path / "src"), tmp_path / "gt")
+    t, T = _camera_path()
+    pts = noisy_samples(toy_mesh, 30_000, 0.0005)
+    _write_run(tmp_path / "run", pts, T[::2], t[::2])
+    app = build_app()
+    args = ["evaluate", str(tmp_path / "run"), "--gt", str(root), "--spacing", "0.004"]
+    res = CliRunner().invoke(app, [*args, "--out", str(tmp_path / "scored"), "--no-report"])
+    assert res.exit_code == 0, res.output
+    m = json.loads((tmp_path / "scored" / "metrics.json").read_text())
+    assert not (tmp_path / "scored" / "report.md").exists()
+    assert not (tmp_path / "run" / "metrics.json").exists()  # --out, not RUN_DIR
+    from sonar_mast3r.io.loader import load_dataset
+
+    ds = load_dataset(root)
+    api = evaluate_run(
+        load_run(tmp_path / "run"),
+        ds,
+        prepared=PreparedGroundTruth.from_dataset(ds, EvalConfig(surface_spacing=0.004)),
+    )
+    assert m["surface"]["scene"]["chamfer_l1"] == pytest.approx(api.scene.chamfer_l1, rel=1e-6)
+    assert m["object_sizes"]["mean_abs_pct_error"] == pytest.approx(api.mean_size_error_pct)
+    assert m["surface"]["scene"]["chamfer_l1"] < 0.005 and "box" in res.output  # 4 mm GT grid
+
+    # a run 1.3x too large, scored after a similarity alignment: the report goes to RUN_DIR
+    Ts = T[::2].copy()
+    Ts[:, :3, 3] *= 1.3
+    _write_run(tmp_path / "big", 1.3 * pts, Ts, t[::2], metric=False)
+    big = ["evaluate", str(tmp_path / "big"), "--gt", str(root), "--spacing", "0.004"]
+    res = CliRunner().invoke(app, [*big, "--align", "sim3"])
+    assert res.exit_code == 0, res.output
+    m = json.loads((tmp_path / "big" / "metrics.json").read_text())
+    assert m["alignment"]["scale"] == pytest.approx(1 / 1.3, rel=0.01)
+    assert m["surface"]["scene"]["chamfer_l1"] < 0.005
+    assert (tmp_path / "big" / "report.md").is_file()
+
+    for bad, what in ((["--align", "umeyama"], "--align"), (["--spacing", "0"], "--spacing")):
+        res = CliRunner().invoke(app, [*args, *bad])
+        assert isinstance(res.exception, ConfigError) and what in str(res.exception)
