@@ -139,6 +139,14 @@ def test_frame_gating_translation_and_rotation():
 def test_published_grid_shape_convention():
     g = grid_from_extent([-0.5, -1.2, -0.5], [2.4, 2.4, 1.3], 2.0 / 398 * 10)
     assert g.shape == (48, 48, 26)
+    for size in ([math.inf, 1.0, 1.0], [math.nan, 1.0, 1.0], [0.0, 1.0, 1.0]):
+        with pytest.raises(ConfigError, match="must be 3 finite"):
+            grid_from_extent([0.0, 0.0, 0.0], size, 0.05)
+    for bad in ([math.inf, 1.0, 1.0], [0.0, math.nan, 0.0]):
+        with pytest.raises(ValueError, match="finite number"):
+            CarveConfig(grid_origin=bad, grid_size=[1.0, 1.0, 1.0])
+        with pytest.raises(ValueError, match="finite number"):
+            CarveConfig(grid_origin=[0.0, 0.0, 0.0], grid_size=bad)
 
 
 def test_preprocess_integer_path_equals_float_path():

@@ -7,6 +7,7 @@ import pytest
 import torch
 
 from sonar_mast3r.acoustic.render import DepthRenderer, render_depth, skip_table
+from sonar_mast3r.errors import ConfigError
 from sonar_mast3r.io.camera import FisheyeCamera, PinholeCamera
 from sonar_mast3r.io.grid import OccupancyGrid
 
@@ -80,6 +81,16 @@ def test_max_range_and_empty_grid():
     assert np.isnan(render_depth(grid, PINHOLE, T, max_range=0.2).numpy()).all()
     empty = OccupancyGrid(np.zeros((4, 4, 4), bool), ORIGIN.copy(), V)
     assert np.isnan(render_depth(empty, PINHOLE, T).numpy()).all()
+
+
+def test_max_range_must_be_a_positive_length():
+    grid, _ = plane_grid()
+    T = looking_down(0.62)
+    unlimited = render_depth(grid, PINHOLE, T).numpy()
+    np.testing.assert_array_equal(render_depth(grid, PINHOLE, T, max_range=np.inf), unlimited)
+    for bad in (np.nan, 0.0, -1.0, "far"):
+        with pytest.raises(ConfigError, match="max range must be a positive length"):
+            render_depth(grid, PINHOLE, T, max_range=bad)
 
 
 def test_batched_poses_equal_single():

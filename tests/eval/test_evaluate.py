@@ -225,6 +225,20 @@ def test_evaluate_command(tmp_path, toy_gt, toy_mesh):
     assert m["surface"]["scene"]["chamfer_l1"] < 0.005
     assert (tmp_path / "big" / "report.md").is_file()
 
-    for bad, what in ((["--align", "umeyama"], "--align"), (["--spacing", "0"], "--spacing")):
+    for bad, what in (
+        (["--align", "umeyama"], "--align"),
+        (["--spacing", "0"], "--spacing"),
+        (["--spacing", "inf"], "--spacing"),  # one sample: metrics of nothing
+    ):
         res = CliRunner().invoke(app, [*args, *bad])
         assert isinstance(res.exception, ConfigError) and what in str(res.exception)
+
+
+def test_surface_spacing_must_be_finite():
+    import math
+
+    from pydantic import ValidationError
+
+    for bad in (math.inf, math.nan, 0.0):
+        with pytest.raises(ValidationError):
+            EvalConfig(surface_spacing=bad)

@@ -429,7 +429,10 @@ def test_max_frames(tmp_path):
     np.testing.assert_array_equal(part.acoustic.frames[1].image, ds.acoustic.frames[1].image)
     if HAS_GT_POSES:
         assert part.ground_truth.sonar_poses.shape == (2, 4, 4)
-    assert len(read_native(root, max_frames=0).acoustic.frames) == 0
+    empty = read_native(root, max_frames=0)
+    assert len(empty.acoustic.frames) == 0
+    # an empty pass (convert --max-frames 0) still writes, ground-truth poses included
+    assert len(read_native(write_native(empty, tmp_path / "empty")).acoustic.frames) == 0
 
 
 def _with_floor(ds):
@@ -461,6 +464,11 @@ def test_floor_heightfield_round_trip_and_validation(tmp_path):
     with pytest.raises(DatasetError, match=r"height must be finite with shape"):
         read_native(out)
     np.savez(out / "gt" / "floor_height.npz", xs=fl.xs, height=fl.height)
+    with pytest.raises(DatasetError, match="not a floor heightfield"):
+        read_native(out)
+    np.savez(out / "gt" / "floor_height.npz", xs=fl.xs, ys=fl.ys, height=fl.height)
+    data = (out / "gt" / "floor_height.npz").read_bytes()
+    (out / "gt" / "floor_height.npz").write_bytes(data[: len(data) // 2])  # truncated
     with pytest.raises(DatasetError, match="not a floor heightfield"):
         read_native(out)
     bad = _with_floor(make_dataset(tmp_path))

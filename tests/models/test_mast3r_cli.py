@@ -58,6 +58,22 @@ def test_download_unreachable_server_is_checkpoint_error(tmp_path):
     (tmp_path / "afile").write_text("")  # a destination that cannot exist is not "offline"
     with pytest.raises(CheckpointError, match="cannot write"):
         download_checkpoint(tmp_path / "afile" / "x.pth", url="http://127.0.0.1:9/x.pth")
+    with pytest.raises(CheckpointError, match="is a folder"):  # before any download
+        download_checkpoint(tmp_path, url="http://127.0.0.1:9/x.pth")
+    for url in ("notaurl", "example.com/x.pth"):  # no scheme: a CheckpointError, no traceback
+        with pytest.raises(CheckpointError, match="not a download address"):
+            download_checkpoint(tmp_path / "x.pth", url=url)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["afile"]
+
+
+def test_convert_to_a_folder_is_refused(tmp_path):
+    from sonar_mast3r.models.mast3r.checkpoint import convert_checkpoint
+
+    src = tmp_path / "in.pth"
+    torch.save({"model": {"a": torch.zeros(2)}}, src)
+    (tmp_path / "out").mkdir()
+    with pytest.raises(CheckpointError, match="is a folder"):
+        convert_checkpoint(src, tmp_path / "out")
 
 
 def test_fetch_requires_licence_acceptance(app, tmp_path):

@@ -38,7 +38,9 @@ from sonar_mast3r.io.sonar import SonarGeometry
 from sonar_mast3r.runtime import resolve_device
 
 CarveMode = Literal["exact", "reference"]
-Vec3 = Annotated[list[float], Field(min_length=3, max_length=3)]
+Vec3 = Annotated[
+    list[Annotated[float, Field(allow_inf_nan=False)]], Field(min_length=3, max_length=3)
+]
 ACOUSTIC_PRESETS = ("acoustic", "acoustic_fine", "acoustic_reference")
 """Packaged carving presets (``sonar_mast3r/configs/<name>.yaml``)."""
 
@@ -101,6 +103,8 @@ class CarveConfig(BaseModel):
             return cls.model_validate(raw)
         except yaml.YAMLError as exc:
             raise ConfigError(f"{path}: not valid YAML: {yaml_problem(exc)}") from None
+        except UnicodeDecodeError as exc:
+            raise ConfigError(f"{path}: not a UTF-8 text file ({exc.reason})") from None
         except ValidationError as exc:
             raise ConfigError(
                 f"{path}: invalid acoustic config: {validation_problems(exc)}"
@@ -239,7 +243,8 @@ def grid_from_extent(origin: Any, size: Any, voxel_size: float) -> GridSpec:
     """The published grid convention: shape = ``int(size / voxel + 1)`` per axis."""
     o = np.asarray(origin, dtype=np.float64)
     s = np.asarray(size, dtype=np.float64)
-    if o.shape != (3,) or s.shape != (3,) or not (np.all(np.isfinite(o)) and np.all(s > 0)):
+    finite = np.all(np.isfinite(o)) and np.all(np.isfinite(s))
+    if o.shape != (3,) or s.shape != (3,) or not (finite and np.all(s > 0)):
         raise ConfigError(
             f"grid origin {o.tolist()} / size {s.tolist()} must be 3 finite, size > 0"
         )

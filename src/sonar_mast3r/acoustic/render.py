@@ -24,6 +24,7 @@ import math
 import numpy as np
 import torch
 
+from sonar_mast3r.errors import ConfigError
 from sonar_mast3r.io.camera import CameraModel
 from sonar_mast3r.io.grid import OccupancyGrid
 from sonar_mast3r.runtime import resolve_device
@@ -244,7 +245,9 @@ class DepthRenderer:
         """Depth for camera-to-world poses ``T_WC`` (4, 4) or (P, 4, 4).
 
         Returns float32 (H, W) or (P, H, W) on the renderer's device; NaN = no hit.
+        ``max_range``: a positive length in metres (infinity = no limit), else a ConfigError.
         """
+        max_range = check_max_range(max_range)
         dev = self.device
         T = torch.as_tensor(np.asarray(T_WC) if not torch.is_tensor(T_WC) else T_WC)
         T = T.to(dev, torch.float64)
@@ -571,6 +574,19 @@ class DepthRenderer:
         occ = (self._skip[flat] == 0) & inside & (ends > starts)
         first = torch.where(occ.any(1), occ.to(torch.int8).argmax(1), starts.shape[1] - 1)
         return starts.gather(1, first[:, None])[:, 0]
+
+
+def check_max_range(max_range: float | None) -> float | None:
+    """``max_range`` as a finite positive float, or None for no limit (None or infinity)."""
+    if max_range is None:
+        return None
+    try:
+        r = float(max_range)
+    except (TypeError, ValueError):
+        r = math.nan
+    if not r > 0:
+        raise ConfigError(f"max range must be a positive length in metres, got {max_range!r}")
+    return None if math.isinf(r) else r
 
 
 def render_depth(

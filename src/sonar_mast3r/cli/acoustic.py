@@ -125,12 +125,16 @@ def render_depth_cmd(
     """
     import numpy as np
 
-    from sonar_mast3r.acoustic.render import DepthRenderer
-    from sonar_mast3r.errors import DatasetError
+    from sonar_mast3r.acoustic.render import DepthRenderer, check_max_range
+    from sonar_mast3r.errors import ConfigError, DatasetError
     from sonar_mast3r.io.atomic import check_output_dir, write_json
     from sonar_mast3r.io.grid import OccupancyGrid
     from sonar_mast3r.io.loader import detect_layout, load_dataset, reader_options
 
+    try:
+        max_range = check_max_range(max_range)  # before the dataset is read
+    except ConfigError as exc:
+        raise ConfigError(f"--max-range: {exc}") from None
     check_output_dir(out)
     grid = OccupancyGrid.load(acoustic_dir)
     kwargs = reader_options(detect_layout(dataset), sonar=False)  # the grid replaces the sonar

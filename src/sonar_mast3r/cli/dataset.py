@@ -72,6 +72,7 @@ def validate(
     2 = invalid (the error names the file and the problem), 1 = warnings with --strict.
     """
     from rich.console import Console
+    from rich.markup import escape
 
     from sonar_mast3r.io.loader import detect_layout, load_dataset
     from sonar_mast3r.io.summary import check_dataset
@@ -83,9 +84,9 @@ def validate(
     n_s = len(ds.acoustic.frames) if ds.acoustic else 0
     n_c = len(ds.optical.frames) if ds.optical else 0
     for w in warnings:
-        console.print(f"[yellow]warning:[/] {w}", highlight=False)
+        console.print(f"[yellow]warning:[/] {escape(str(w))}", highlight=False)
     console.print(
-        f"[bold green]valid[/] {layout} dataset {ds.name!r}: {n_s} sonar frames, "
+        f"[bold green]valid[/] {layout} dataset {escape(repr(ds.name))}: {n_s} sonar frames, "
         f"{n_c} camera frames{', ground truth' if ds.ground_truth else ''}"
         f"{f', {len(warnings)} warning(s)' if warnings else ''}",
         highlight=False,
@@ -127,6 +128,7 @@ def convert(
     Console().print(
         f"wrote {out}: {n_s} sonar frames, {n_c} camera frames (from {layout} {dataset})",
         highlight=False,
+        markup=False,
     )
 
 

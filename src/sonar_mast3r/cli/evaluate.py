@@ -33,6 +33,7 @@ def register(app: typer.Typer) -> None:
 def print_size_table(res, console=None) -> None:
     """Print an evaluation's object-size table (the paper's Table II layout) with rich."""
     from rich.console import Console
+    from rich.markup import escape
     from rich.table import Table
 
     console = console or Console()
@@ -43,9 +44,9 @@ def print_size_table(res, console=None) -> None:
     title = f"Object sizes: {res.method} on {res.dataset.get('name', '?')}"
     if ntu is not None:
         title += f" ({ntu} NTU)"
-    t = Table(title=title)
+    t = Table(title=escape(title))
     for col in ("object", "measured [m]", "truth [m]", "error [m]", "error [%]"):
-        t.add_column(col, justify="left" if col == "object" else "right")
+        t.add_column(escape(col), justify="left" if col == "object" else "right")
     for r in res.sizes.rows:
         if r.detected:
             t.add_row(
@@ -107,7 +108,7 @@ def evaluate(
 
     if align not in ("auto", "none", "sim3"):
         raise ConfigError(f"--align must be auto, none or sim3, not {align!r}")
-    if not spacing > 0:
+    if not 0 < spacing < float("inf"):
         raise ConfigError(f"--spacing must be a positive length in metres, got {spacing}")
     out = check_output_dir(out or run_dir)
     console = Console()
@@ -122,8 +123,8 @@ def evaluate(
     print_size_table(res, console)
     if report:
         path = write_report(res, ds.ground_truth.objects, out)
-        console.print(f"report: {path}")
-    console.print(f"metrics: {out / 'metrics.json'}")
+        console.print(f"report: {path}", markup=False)
+    console.print(f"metrics: {out / 'metrics.json'}", markup=False)
 
 
 def benchmark_turbidity(

@@ -91,6 +91,7 @@ def import_recording(
     acoustic/, optical/) and prints what was imported, skipped and where the streams have gaps.
     """
     from rich.console import Console
+    from rich.markup import escape
 
     console = Console(stderr=True)
     suffix = source.suffix.lower()
@@ -161,7 +162,7 @@ def import_recording(
                 raise ConfigError(f"invalid import option: {exc}") from None
             dataset = read_recording(source, cfg, progress=True)
     for w in caught:
-        console.print(f"[yellow]warning:[/] {w.message}", highlight=False)
+        console.print(f"[yellow]warning:[/] {escape(str(w.message))}", highlight=False)
     write_native(
         dataset, out, overwrite=overwrite, image_format="jpg" if jpg else "png", progress=True
     )
@@ -169,6 +170,7 @@ def import_recording(
 
 
 def _list(source: Path, console) -> None:
+    from rich.markup import escape
     from rich.table import Table
 
     if source.suffix.lower() == ".oculus":
@@ -181,26 +183,29 @@ def _list(source: Path, console) -> None:
             f"{p.n_beams} beams x {p.n_ranges} ranges, {p.range_resolution * p.n_ranges:.2f} m, "
             f"t = [{log.times.min():.3f}, {log.times.max():.3f}]",
             highlight=False,
+            markup=False,
         )
         return
     from sonar_mast3r.io.ros import RosImportConfig, inspect_recording
     from sonar_mast3r.io.ros.reader import pick_topics
 
     info = inspect_recording(source)
-    table = Table(title=f"{source} ({info.storage}, ROS {info.ros_version})")
+    table = Table(title=escape(f"{source} ({info.storage}, ROS {info.ros_version})"))
     for col in ("topic", "type", "messages"):
         table.add_column(col)
     for t in info.topics:
-        table.add_row(t.topic, t.msgtype, str(t.count))
+        table.add_row(escape(t.topic), escape(t.msgtype), str(t.count))
     console.print(table)
     console.print(
         f"time span: {info.start:.3f} .. {info.end:.3f} s ({info.end - info.start:.1f} s)"
     )
     try:
         sonar, cam, cinfo = pick_topics(info, RosImportConfig())
-        console.print(f"auto-detected: sonar {sonar}, camera {cam}, camera info {cinfo}")
+        console.print(
+            f"auto-detected: sonar {sonar}, camera {cam}, camera info {cinfo}", markup=False
+        )
     except RecordingError as exc:
-        console.print(f"auto-detection: {exc}", highlight=False)
+        console.print(f"auto-detection: {exc}", highlight=False, markup=False)
 
 
 def _summary(dataset, out: Path, console) -> None:
@@ -233,4 +238,4 @@ def _summary(dataset, out: Path, console) -> None:
                 lines.append(f"  {key} gaps: {gaps}{more}")
     if rep.get("gaps"):
         lines.append(f"  gaps: {len(rep['gaps'])}")
-    console.print("\n".join(lines), highlight=False)
+    console.print("\n".join(lines), highlight=False, markup=False)

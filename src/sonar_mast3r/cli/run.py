@@ -269,4 +269,5 @@ def run(
         if fps
         else f"{t['frames']} frames -> {out}",
         highlight=False,
+        markup=False,
     )

@@ -114,7 +114,7 @@ def simulate(
             cfg, dict(PRESET_NTU), out, overwrite=overwrite, progress=True
         )
         for name, ds in result.items():
-            console.print(f"wrote {ds.root}  ({name}, {ds.metadata['ntu']:g} NTU)")
+            console.print(f"wrote {ds.root}  ({name}, {ds.metadata['ntu']:g} NTU)", markup=False)
         return
     ds = run(cfg, out, overwrite=overwrite, progress=True)
     n_s = len(ds.acoustic.frames) if ds.acoustic else 0
@@ -122,5 +122,6 @@ def simulate(
     console.print(
         f"wrote {ds.root}: {n_s} sonar pings, {n_c} camera frames, "
         f"{level_name(cfg.water.ntu)} = {cfg.water.ntu:g} NTU, seed {cfg.seed}; "
-        f"contact sheet {Path(ds.root) / 'contact_sheet.png'}"
+        f"contact sheet {Path(ds.root) / 'contact_sheet.png'}",
+        markup=False,
     )

@@ -65,6 +65,7 @@ class EvalConfig(BaseModel):
     surface_spacing: float = Field(
         0.0015,
         gt=0.0,
+        allow_inf_nan=False,
         description="GT surface sample spacing [m] (spec: 1 mm; 1.5 mm keeps 2 CPUs fast)",
     )
     roi_lo: tuple[float, float, float] | None = Field(WORKSPACE_LO, description="ROI min [m]")

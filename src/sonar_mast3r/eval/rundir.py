@@ -97,13 +97,20 @@ def load_run(run_dir: str | Path) -> RunOutputs:
     rj = root / "run.json"
     if rj.is_file():
         try:
-            out.run_info = json.loads(rj.read_text())
-        except json.JSONDecodeError as exc:
+            info = json.loads(rj.read_text(encoding="utf-8"))
+        except (json.JSONDecodeError, UnicodeDecodeError) as exc:
             raise DatasetError(rj, f"not valid JSON: {exc}") from None
+        if not isinstance(info, dict):
+            raise DatasetError(rj, f"expected a JSON object, got {type(info).__name__}")
+        out.run_info = info
     fj = root / "frames.jsonl"
     if fj.is_file():
         modes: Counter[str] = Counter()
-        for lineno, line in enumerate(fj.read_text().splitlines(), 1):
+        try:
+            text = fj.read_text(encoding="utf-8")
+        except UnicodeDecodeError as exc:
+            raise DatasetError(fj, f"not a UTF-8 JSON-lines file: {exc}") from None
+        for lineno, line in enumerate(text.splitlines(), 1):
             if not line.strip():
                 continue
             try:

@@ -25,7 +25,11 @@ def read_tum(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
     if not path.is_file():
         raise DatasetError(path, "trajectory file not found")
     ts, poses = [], []
-    for lineno, line in enumerate(path.read_text().splitlines(), 1):
+    try:
+        text = path.read_text(encoding="utf-8")
+    except UnicodeDecodeError as exc:
+        raise DatasetError(path, f"not a text TUM trajectory: {exc}") from None
+    for lineno, line in enumerate(text.splitlines(), 1):
         s = line.strip()
         if not s or s.startswith("#"):
             continue
@@ -34,8 +38,10 @@ def read_tum(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
             vals = [float(p) for p in parts]
         except ValueError:
             raise DatasetError(path, f"line {lineno}: not numeric: {s[:60]!r}") from None
-        if len(vals) != 8 or not np.all(np.isfinite(vals)):
-            raise DatasetError(path, f"line {lineno}: expected 8 finite numbers, got {len(vals)}")
+        if len(vals) != 8:
+            raise DatasetError(path, f"line {lineno}: expected 8 numbers, got {len(vals)}")
+        if not np.all(np.isfinite(vals)):
+            raise DatasetError(path, f"line {lineno}: NaN or infinite value in {s[:60]!r}")
         q = np.array(vals[4:8])
         nq = np.linalg.norm(q)
         if abs(nq - 1.0) > 1e-3:

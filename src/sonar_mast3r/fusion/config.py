@@ -267,12 +267,18 @@ def _read_yaml(path: Path, depth: int = 0) -> dict:
     if not path.is_file():
         raise ConfigError(f"{path}: fusion config file not found")
     try:
-        data = yaml.safe_load(path.read_text()) or {}
+        data = yaml.safe_load(path.read_text(encoding="utf-8")) or {}
     except yaml.YAMLError as exc:
         raise ConfigError(f"{path}: not valid YAML: {yaml_problem(exc)}") from None
+    except UnicodeDecodeError as exc:
+        raise ConfigError(f"{path}: not a UTF-8 text file ({exc.reason})") from None
     if not isinstance(data, dict):
         raise ConfigError(f"{path}: expected a mapping at the top level")
     parent = data.pop("inherit", None)
+    if parent is not None and not isinstance(parent, str):
+        raise ConfigError(
+            f"{path}: 'inherit' must be a file path or preset name, got {type(parent).__name__}"
+        )
     if parent:
         p = Path(parent)
         if not p.is_absolute():

@@ -77,9 +77,34 @@ def _json_default(obj: Any) -> Any:
 def check_output_dir(path: str | Path) -> Path:
     """``path`` if outputs can go into it (a folder, or nothing yet), else a ConfigError.
 
-    Commands call it before their work, so that an ``--out`` naming a file fails at once.
+    Commands call it before their work, so that an ``--out`` naming a file, or a place that
+    cannot be written (no permission, read-only file system), fails at once, not after it.
     """
     p = Path(path)
     if p.exists() and not p.is_dir():
         raise ConfigError(f"--out {p}: exists and is not a folder (give a folder for the outputs)")
+    check_writable(p, "--out")
     return p
+
+
+def check_writable(path: str | Path, what: str = "--out", *, beside: bool = False) -> None:
+    """Raise :class:`ConfigError` unless files can be created inside the folder ``path``
+    (``beside``: next to ``path``, where a temporary copy of it is built).
+
+    Probes that folder when it exists, else its nearest existing ancestor (the folders that
+    would be created below it) with a temporary file that is removed at once; nothing else
+    is created.
+    """
+    p = Path(path)
+    probe = p.absolute().parent if beside else p.absolute()
+    while not probe.exists() and probe != probe.parent:
+        probe = probe.parent
+    if not probe.is_dir():
+        raise ConfigError(f"{what} {p}: {probe} is not a folder, so this cannot be created")
+    try:
+        with tempfile.TemporaryFile(dir=probe):
+            pass
+    except OSError as exc:
+        raise ConfigError(
+            f"{what} {p}: cannot write in {probe} ({exc.strerror or exc}); choose another place"
+        ) from None

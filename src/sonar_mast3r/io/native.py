@@ -48,7 +48,7 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
 from sonar_mast3r.errors import ConfigError, DatasetError, validation_problems
-from sonar_mast3r.io.atomic import _json_default
+from sonar_mast3r.io.atomic import _json_default, check_writable
 from sonar_mast3r.io.camera import CameraFrame, CameraModel, FisheyeCamera, PinholeCamera
 from sonar_mast3r.io.dataset import (
     AcousticPass,
@@ -310,6 +310,7 @@ def check_target(path: str | Path, overwrite: bool) -> Path:
         )
     if target.exists() and not (target / META_FILE).is_file() and not _is_empty_dir(target):
         raise DatasetError(target, "exists and is not a native dataset; refusing to replace it")
+    check_writable(target, beside=True)  # the dataset is built in a temporary folder beside it
     return target
 
 
@@ -787,11 +788,13 @@ def _read_ground_truth(
         kwargs["occupancy"] = OccupancyGrid.load(_existing(root, m.occupancy))
     if m.floor is not None:
         path = _existing(root, m.floor)
-        try:
-            with np.load(path, allow_pickle=False) as z:
-                arrays = {k: np.asarray(z[k], dtype=np.float64) for k in ("xs", "ys", "height")}
-        except (OSError, ValueError, KeyError) as e:
-            raise DatasetError(path, f"not a floor heightfield (xs, ys, height): {e}") from e
+        try:  # also a truncated or corrupt archive (zipfile.BadZipFile, zlib.error, EOFError)
+            raw = _load_npz(path, ("xs", "ys", "height"))
+        except DatasetError as e:
+            raise DatasetError(
+                path, f"not a floor heightfield (xs, ys, height): {e.problem}"
+            ) from None
+        arrays = {k: _numbers(v, path, k) for k, v in raw.items()}
         kwargs["floor"] = _check_floor(FloorHeightfield(**arrays), path)
     gt_fields = {f.name for f in dataclasses.fields(GroundTruth)}
     for key, attr, pass_, pmeta in (

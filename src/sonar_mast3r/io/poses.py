@@ -46,6 +46,8 @@ def validate_poses(Ts: object, source: str | Path = "<poses>") -> np.ndarray:
     arr = np.asarray(Ts, dtype=np.float64) if not isinstance(Ts, np.ndarray) else Ts
     if arr.ndim != 3 or arr.shape[1:] != (4, 4):
         raise PoseError(source, f"poses have shape {arr.shape}, expected (N, 4, 4)")
+    if len(arr) == 0:  # an empty pass (e.g. --max-frames 0) has no poses to check
+        return np.zeros((0, 4, 4), dtype=np.float64)
     return np.stack([validate_pose(T, source, f"pose {i}") for i, T in enumerate(arr)])
 
 

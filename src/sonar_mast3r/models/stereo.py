@@ -172,9 +172,9 @@ def load_stereo_config(path: str | Path | None = None) -> StereoConfig:
     if not path.exists() and path.suffix == "" and path.parent == Path(".") and preset.is_file():
         path = preset
     try:
-        data = yaml.safe_load(path.read_text()) or {}
-    except OSError as exc:
-        raise ConfigError(f"{path}: cannot read stereo config: {exc}") from exc
+        data = yaml.safe_load(path.read_text(encoding="utf-8")) or {}
+    except (OSError, UnicodeDecodeError) as exc:
+        raise ConfigError(f"{path}: cannot read stereo config: {exc}") from None
     except yaml.YAMLError as exc:
         raise ConfigError(f"{path}: not valid YAML: {yaml_problem(exc)}") from None
     if not isinstance(data, dict):

@@ -338,7 +338,12 @@ def load_config(path: str | Path | None = None, **overrides: object) -> SimConfi
         p = Path(path)
         if not p.is_file():
             raise ConfigError(f"simulator config {p} not found")
-        text = p.read_text()
+        try:
+            text = p.read_text(encoding="utf-8")
+        except UnicodeDecodeError as exc:
+            raise ConfigError(
+                f"simulator config {p}: not a UTF-8 text file ({exc.reason})"
+            ) from None
         source = str(p)
     try:
         data = yaml.safe_load(text) or {}

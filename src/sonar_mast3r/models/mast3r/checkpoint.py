@@ -267,6 +267,8 @@ def convert_checkpoint(
     src, dst = Path(src), Path(dst)
     if src.resolve() == dst.resolve():
         raise CheckpointError(f"{dst}: output would overwrite the input")
+    if dst.is_dir():  # found before the (long) read and check, not at the final rename
+        raise CheckpointError(f"{dst} is a folder; give the .safetensors file to write")
     ckpt = read_checkpoint(src)
     cfg = resolve_config(config, ckpt.constructor)
     with torch.device("meta"):

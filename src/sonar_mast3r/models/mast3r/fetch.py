@@ -47,12 +47,20 @@ def download_checkpoint(
     from sonar_mast3r.models.mast3r.checkpoint import _atomic_target
 
     dest = Path(dest)
+    if dest.is_dir():  # os.replace onto it would fail only after the whole download
+        raise CheckpointError(
+            f"{dest} is a folder; give the file to write, e.g. {dest / CHECKPOINT_NAME}"
+        )
     try:  # a destination that cannot be written is no network problem: say so first
         dest.parent.mkdir(parents=True, exist_ok=True)
     except OSError as exc:
         raise CheckpointError(f"cannot write {dest}: {exc}") from None
     try:
-        with urllib.request.urlopen(url, timeout=timeout) as resp, _atomic_target(dest) as tmp:
+        request = urllib.request.Request(url)
+    except ValueError as exc:  # "unknown url type": no scheme, a typo
+        raise CheckpointError(f"{url!r} is not a download address ({exc})") from None
+    try:
+        with urllib.request.urlopen(request, timeout=timeout) as resp, _atomic_target(dest) as tmp:
             total = resp.headers.get("Content-Length")
             total_n = int(total) if total and total.isdigit() else None
             done = 0
