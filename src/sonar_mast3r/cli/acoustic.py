@@ -58,7 +58,7 @@ def acoustic(
     from sonar_mast3r.acoustic.carve import CarveConfig
     from sonar_mast3r.acoustic.mesh import MESH_FORMATS, export_mesh, grid_to_mesh
     from sonar_mast3r.errors import ConfigError, DatasetError
-    from sonar_mast3r.io.atomic import check_output_dir, write_json
+    from sonar_mast3r.io.atomic import check_output_dir, staged_outputs, write_json
     from sonar_mast3r.io.loader import detect_layout, load_dataset, reader_options
     from sonar_mast3r.runtime import resolve_device
 
@@ -84,14 +84,14 @@ def acoustic(
             overrides[key] = value
     cfg = CarveConfig.for_dataset_metadata(ds.metadata, **overrides)
     result = cfg.setup().carve(ds.acoustic, progress=True)
-    out.mkdir(parents=True, exist_ok=True)
-    result.grid.save(out / "occupancy.npz")
     mesh = grid_to_mesh(result.grid)
-    export_mesh(mesh, out / f"acoustic_mesh.{mesh_format}")
     stats = result.stats()
     stats["dataset"] = str(dataset)
     stats["mesh_faces"] = len(mesh.faces)
-    write_json(out / "acoustic_stats.json", stats)
+    with staged_outputs(out) as stage:  # the three files replace an earlier run's together
+        result.grid.save(stage("occupancy.npz"))
+        export_mesh(mesh, stage(f"acoustic_mesh.{mesh_format}"))
+        write_json(stage("acoustic_stats.json"), stats)
     typer.echo(
         f"{result.mode}: {result.frames_used}/{result.frames_total} frames in "
         f"{result.carve_seconds:.2f} s ({result.frames_per_second:.1f} frames/s, {result.device}); "
@@ -127,7 +127,7 @@ def render_depth_cmd(
 
     from sonar_mast3r.acoustic.render import DepthRenderer, check_max_range
     from sonar_mast3r.errors import ConfigError, DatasetError
-    from sonar_mast3r.io.atomic import check_output_dir, write_json
+    from sonar_mast3r.io.atomic import check_output_dir, staged_outputs, write_json
     from sonar_mast3r.io.grid import OccupancyGrid
     from sonar_mast3r.io.loader import detect_layout, load_dataset, reader_options
 
@@ -145,36 +145,37 @@ def render_depth_cmd(
     if scale != 1.0:
         cam = cam.scaled(max(1, round(cam.width * scale)), max(1, round(cam.height * scale)))
     renderer = DepthRenderer(grid, cam, device=device or "cpu")  # the documented default
-    out.mkdir(parents=True, exist_ok=True)
     records = []
     from rich.progress import track
 
-    for frame in track(ds.optical.frames, description="rendering depth"):
-        depth = renderer.render(frame.pose, subvoxel=subvoxel, z_depth=z_depth, max_range=max_range)
-        d = depth.cpu().numpy()
-        name = f"depth_{frame.index:04d}"
-        write_depth_png(out / f"{name}.png", d)
-        write_color_png(out / f"{name}_color.png", d)
-        valid = np.isfinite(d)
-        records.append(
-            {
-                "index": frame.index,
-                "valid_fraction": float(valid.mean()),
-                "min_m": float(d[valid].min()) if valid.any() else None,
-                "median_m": float(np.median(d[valid])) if valid.any() else None,
-                "max_m": float(d[valid].max()) if valid.any() else None,
-            }
-        )
-    write_json(
-        out / "depth_stats.json",
-        {
+    # all images and depth_stats.json replace an earlier run's together
+    with staged_outputs(out) as stage:
+        for frame in track(ds.optical.frames, description="rendering depth"):
+            depth = renderer.render(
+                frame.pose, subvoxel=subvoxel, z_depth=z_depth, max_range=max_range
+            )
+            d = depth.cpu().numpy()
+            name = f"depth_{frame.index:04d}"
+            write_depth_png(stage(f"{name}.png"), d)
+            write_color_png(stage(f"{name}_color.png"), d)
+            valid = np.isfinite(d)
+            records.append(
+                {
+                    "index": frame.index,
+                    "valid_fraction": float(valid.mean()),
+                    "min_m": float(d[valid].min()) if valid.any() else None,
+                    "median_m": float(np.median(d[valid])) if valid.any() else None,
+                    "max_m": float(d[valid].max()) if valid.any() else None,
+                }
+            )
+        stats = {
             "z_depth": z_depth,
             "subvoxel": subvoxel,
             "width": cam.width,
             "height": cam.height,
             "frames": records,
-        },
-    )
+        }
+        write_json(stage("depth_stats.json"), stats)
     typer.echo(f"rendered {len(records)} depth images ({cam.width}x{cam.height}) -> {out}")
 
 

@@ -28,7 +28,7 @@ import torch
 from sonar_mast3r import __version__
 from sonar_mast3r.fusion import sim3
 from sonar_mast3r.fusion.pipeline import Pipeline
-from sonar_mast3r.io.atomic import write_bytes, write_json, write_npz, write_text
+from sonar_mast3r.io.atomic import staged_outputs, write_bytes, write_json, write_npz, write_text
 from sonar_mast3r.optical.color import correct_colors
 
 
@@ -190,11 +190,27 @@ def write_outputs(
     elif fallback is not None:
         pts = np.concatenate([np.asarray(pts, np.float32), fallback.points.astype(np.float32)])
         cols = np.concatenate([np.asarray(cols, np.uint8), fallback.colors.astype(np.uint8)])
-    write_bytes(out / "reconstruction.ply", ply_bytes(pts, cols))
     arr = keyframe_arrays(pipe)
-    write_npz(out / "keyframes.npz", **arr)
-    write_text(out / "trajectory.tum", tum_text(arr["timestamp"], arr["T_world"]))
-    write_text(out / "frames.jsonl", "".join(json.dumps(r.to_json()) + "\n" for r in pipe.results))
+    run = _run_record(pipe, len(pts), n_optical, extra, wall_s, fallback)
+    with staged_outputs(out) as stage:  # the five files replace an earlier run's together
+        write_bytes(stage("reconstruction.ply"), ply_bytes(pts, cols))
+        write_npz(stage("keyframes.npz"), **arr)
+        write_text(stage("trajectory.tum"), tum_text(arr["timestamp"], arr["T_world"]))
+        lines = "".join(json.dumps(r.to_json()) + "\n" for r in pipe.results)
+        write_text(stage("frames.jsonl"), lines)
+        write_json(stage("run.json"), run)
+    return {name: out / name for name in OUTPUT_FILES}
+
+
+def _run_record(
+    pipe: Pipeline,
+    n_points: int,
+    n_optical: int,
+    extra: dict[str, Any] | None,
+    wall_s: float | None,
+    fallback: AcousticPoints | None,
+) -> dict[str, Any]:
+    """The content of ``run.json``: versions, configuration, totals and timings."""
     processed = [r for r in pipe.results if r.mode != "dropped"]
     ms_total = sum(r.ms.get("total", 0.0) for r in processed)
     stage_ms: dict[str, float] = {}
@@ -202,7 +218,7 @@ def write_outputs(
         for k, v in r.ms.items():
             stage_ms[k] = stage_ms.get(k, 0.0) + v
     summary = pipe.summary()
-    run = {
+    return {
         "tool": "sonar-mast3r run",
         "version": __version__,
         "versions": {
@@ -217,7 +233,7 @@ def write_outputs(
         "config": pipe.config.model_dump(mode="json"),
         "totals": {
             **summary,
-            "points": len(pts),
+            "points": n_points,
             "optical_points": n_optical,
             "mean_ms_per_stage": {k: v / max(len(processed), 1) for k, v in stage_ms.items()},
         },
@@ -226,5 +242,3 @@ def write_outputs(
         "fallback": None if fallback is None else fallback.to_json(),
         **(extra or {}),
     }
-    write_json(out / "run.json", run)
-    return {name: out / name for name in OUTPUT_FILES}

@@ -1,7 +1,8 @@
 """Atomic output: write to a temporary file beside the target, then rename over it.
 
 A crash or a full disk never leaves a half-written output behind, and an existing file is
-only replaced once its successor is complete.
+only replaced once its successor is complete. :func:`staged_outputs` does the same for the
+several files of one command: none replaces its predecessor until all are written.
 """
 
 from __future__ import annotations
@@ -10,7 +11,8 @@ import contextlib
 import json
 import os
 import tempfile
-from collections.abc import Iterator
+import uuid
+from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import IO, Any
 
@@ -62,6 +64,41 @@ def write_bytes(path: str | Path, data: bytes) -> None:
     """Write bytes atomically."""
     with atomic_open(path, "wb") as fh:
         fh.write(data)
+
+
+@contextlib.contextmanager
+def staged_outputs(folder: str | Path) -> Iterator[Callable[[str], Path]]:
+    """Write several files into ``folder`` as one set.
+
+    Yields ``stage(name) -> Path``: a hidden path in ``folder`` to write ``name`` to (with the
+    ``write_*`` functions or any writer). When the block ends without an error, every staged
+    file is renamed onto its name, in the order staged, so a command's last file (its
+    ``run.json``, say) lands last. On an error the staged files are removed and the folder's
+    previous outputs are left as they were: a failed re-run never mixes new files with old.
+    """
+    folder = Path(folder)
+    folder.mkdir(parents=True, exist_ok=True)
+    token = uuid.uuid4().hex[:12]
+    staged: dict[str, Path] = {}
+
+    def stage(name: str) -> Path:
+        if Path(name).name != name:
+            raise ValueError(f"staged output {name!r} must be a plain file name")
+        p = Path(name)  # the suffix stays last: writers that choose a format by it still can
+        staged[name] = folder / f".{p.stem}.staged-{token}{p.suffix}"
+        return staged[name]
+
+    try:
+        yield stage
+        for name, tmp in staged.items():
+            if not tmp.exists():
+                raise FileNotFoundError(f"staged output {name!r} was never written")
+        for name, tmp in staged.items():
+            os.replace(tmp, folder / name)
+    finally:
+        for tmp in staged.values():
+            with contextlib.suppress(FileNotFoundError):
+                os.unlink(tmp)
 
 
 def _json_default(obj: Any) -> Any:
