@@ -293,3 +293,24 @@ def test_cli_falls_back_to_the_acoustic_model_when_optics_fail(on_disk, tmp_path
     assert result.exit_code == 0, result.output
     assert json.loads((out2 / "run.json").read_text())["fallback"] is None
     assert len(read_ply_points(out2 / "reconstruction.ply")[0]) == 0
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "what"),
+    [
+        ({"max_frames": 0}, "max_frames"),
+        ({"max_frames": -3}, "max_frames"),
+        ({"speed": 0.0}, "speed"),
+        ({"speed": float("nan")}, "speed"),
+    ],
+)
+def test_execute_refuses_bad_frame_counts_and_speeds(tmp_path, kwargs, what):
+    """The Python entry point checks what the CLI's option ranges check (0 frames used to mean
+    all of them, -3 the last three, speed 0 a division by zero) before reading anything."""
+    with pytest.raises(ConfigError, match=what):
+        run_cli.execute(tmp_path / "missing", out=tmp_path / "out", **kwargs)
+    assert not (tmp_path / "out").exists()
+    from sonar_mast3r.fusion.pipeline import run_realtime
+
+    with pytest.raises(ConfigError, match="speed"):
+        run_realtime(None, [], speed=0.0)  # type: ignore[arg-type]

@@ -81,9 +81,10 @@ def execute(
 ) -> dict[str, Any]:
     """What ``run`` does, callable from Python; returns ``run.json``'s content."""
     import json
+    import math
     import time
 
-    from sonar_mast3r.errors import DatasetError
+    from sonar_mast3r.errors import ConfigError, DatasetError
     from sonar_mast3r.fusion.config import load_fusion_config
     from sonar_mast3r.fusion.outputs import write_outputs
     from sonar_mast3r.fusion.pipeline import GridDepth, run_offline, run_realtime
@@ -91,6 +92,10 @@ def execute(
     from sonar_mast3r.io.loader import load_dataset
     from sonar_mast3r.runtime import resolve_device
 
+    if max_frames is not None and max_frames < 1:
+        raise ConfigError(f"max_frames must be >= 1 (or None for all), got {max_frames}")
+    if not (math.isfinite(speed) and speed > 0):
+        raise ConfigError(f"speed must be a positive, finite factor of real time, got {speed}")
     check_output_dir(out)
     dev = str(resolve_device(device))
     if viz:

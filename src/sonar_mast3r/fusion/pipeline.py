@@ -917,6 +917,8 @@ def run_realtime(
     Whenever processing falls behind, the frames that arrived meanwhile are dropped (recorded as
     ``dropped``) and the newest one is processed, as a live system would.
     """
+    if not (math.isfinite(speed) and speed > 0):
+        raise ConfigError(f"speed must be a positive, finite factor of real time, got {speed}")
     if not frames:
         return []
     ts = np.array([f.timestamp for f in frames], dtype=np.float64)
