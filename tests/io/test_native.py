@@ -494,3 +494,21 @@ def test_occupancy_file_validated(tmp_path):
         np.savez(tmp_path / "occupancy.npz", **{**good, key: value})
         with pytest.raises(DatasetError, match=match):
             OccupancyGrid.load(tmp_path)
+
+
+def test_duplicate_frame_indices_are_refused(tmp_path):
+    """Outputs are keyed by frame index (frames.jsonl, render-depth's depth_<index>.png):
+    two frames of a pass with one index are refused on writing and on reading."""
+    ds = make_dataset(tmp_path)
+    root = write_native(ds, tmp_path / "n")
+    csv = root / "acoustic" / "poses.csv"
+    lines = csv.read_text().splitlines()
+    second = lines[2].split(",")
+    lines[2] = ",".join([lines[1].split(",")[0], *second[1:]])
+    csv.write_text("\n".join(lines) + "\n")
+    with pytest.raises(DatasetError, match=r"frame index \d+ is used by 2 frames"):
+        read_native(root)
+    ds.acoustic.frames[1].index = ds.acoustic.frames[0].index
+    with pytest.raises(DatasetError, match="needs its own index"):
+        write_native(ds, tmp_path / "dup")
+    assert not (tmp_path / "dup").exists()

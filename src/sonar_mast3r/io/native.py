@@ -443,8 +443,21 @@ def _write_ground_truth(ds: Dataset, root: Path, target: Path) -> dict[str, Any]
     return out
 
 
+def _check_unique_indices(idx: np.ndarray, path: Path) -> None:
+    # outputs are named and keyed by frame index (frames.jsonl, depth_<index>.png)
+    values, counts = np.unique(idx, return_counts=True)
+    if (counts > 1).any():
+        k = int(np.argmax(counts > 1))
+        raise DatasetError(
+            path,
+            f"frame index {int(values[k])} is used by {int(counts[k])} frames; each "
+            "frame of a pass needs its own index",
+        )
+
+
 def _write_pose_csv(path: Path, frames: Sequence[SonarFrame | CameraFrame]) -> None:
     idx = np.array([f.index for f in frames], dtype=np.int64)
+    _check_unique_indices(idx, path)
     t = np.array([f.timestamp for f in frames], dtype=np.float64)
     poses = np.stack([f.pose for f in frames]) if frames else np.zeros((0, 4, 4))
     _write_pose_rows(path, idx, t, poses)
@@ -885,6 +898,7 @@ def read_pose_csv(
     idx_f = data[:, 0]
     if not np.all(np.isfinite(idx_f)) or not np.all(idx_f == np.round(idx_f)):
         raise DatasetError(path, "the 'index' column must hold integers")
+    _check_unique_indices(idx_f.astype(np.int64), path)
     t = validate_timestamps(data[:, 1], path)
     poses = np.zeros((len(rows), 4, 4))
     poses[:, :3, :] = data[:, 2:].reshape(-1, 3, 4)
