@@ -104,7 +104,7 @@ def evaluate(
     from sonar_mast3r.eval.report import write_report
     from sonar_mast3r.eval.rundir import load_run
     from sonar_mast3r.io import load_dataset
-    from sonar_mast3r.io.atomic import check_output_dir
+    from sonar_mast3r.io.atomic import check_output_dir, staged_outputs
 
     if align not in ("auto", "none", "sim3"):
         raise ConfigError(f"--align must be auto, none or sim3, not {align!r}")
@@ -118,11 +118,12 @@ def evaluate(
         prepared = PreparedGroundTruth.from_dataset(ds, EvalConfig(surface_spacing=spacing))
     with console.status("scoring"):
         res = evaluate_run(run, ds, prepared=prepared, alignment=None if align == "auto" else align)
-    out.mkdir(parents=True, exist_ok=True)
-    res.write(out / "metrics.json")
+    with staged_outputs(out) as stage:  # metrics and report replace earlier ones together
+        res.write(stage("metrics.json"))
+        if report:
+            path = write_report(res, ds.ground_truth.objects, out, stage=stage)
     print_size_table(res, console)
     if report:
-        path = write_report(res, ds.ground_truth.objects, out)
         console.print(f"report: {path}", markup=False)
     console.print(f"metrics: {out / 'metrics.json'}", markup=False)
 

@@ -9,14 +9,14 @@
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from pathlib import Path
 
 import numpy as np
 
 from sonar_mast3r.eval.evaluate import EvalResult
 from sonar_mast3r.eval.objects import SizeTable
-from sonar_mast3r.io.atomic import atomic_open, write_text
+from sonar_mast3r.io.atomic import atomic_open, staged_outputs, write_text
 from sonar_mast3r.io.dataset import ObjectTruth
 
 
@@ -319,10 +319,16 @@ def write_report(
     objects: Sequence[ObjectTruth],
     out_dir: str | Path,
     title: str | None = None,
+    *,
+    stage: Callable[[str], Path] | None = None,
 ) -> Path:
-    """Write ``report.md``, ``recon_views.png`` and ``object_sizes.png`` into ``out_dir``."""
+    """Write ``report.md``, ``recon_views.png`` and ``object_sizes.png`` into ``out_dir``, as
+    one set (:func:`~sonar_mast3r.io.atomic.staged_outputs`; ``stage``: the caller's set, to
+    which ``metrics.json`` may belong too)."""
     out_dir = Path(out_dir)
-    out_dir.mkdir(parents=True, exist_ok=True)
+    if stage is None:
+        with staged_outputs(out_dir) as own:
+            return write_report(res, objects, out_dir, title, stage=own)
     name = res.dataset.get("name", "dataset")
     title = title or f"Evaluation of {res.method} on {name}"
     ntu = res.dataset.get("ntu")
@@ -331,7 +337,7 @@ def write_report(
         res.points_eval,
         res.colors_eval,
         objects,
-        out_dir / "recon_views.png",
+        stage("recon_views.png"),
         f"{res.method} on {name}{sub}",
     )
     parts = [f"# {title}\n", f"Dataset: `{name}`{sub}. Run: `{res.run.get('dir', '')}`.\n"]
@@ -349,11 +355,10 @@ def write_report(
     parts.append("![reconstruction views](recon_views.png)\n")
     parts.append(summary_markdown(res))
     if res.sizes is not None and res.sizes.rows:
-        plot_sizes(res.sizes, out_dir / "object_sizes.png", f"{res.method} on {name}{sub}")
+        plot_sizes(res.sizes, stage("object_sizes.png"), f"{res.method} on {name}{sub}")
         parts.append("## Object sizes (as the paper's Table II)\n")
         parts.append(size_table_markdown(res.sizes) + "\n")
         parts.append("![object sizes](object_sizes.png)\n")
     parts.append("Metric definitions and the `metrics.json` schema: `docs/evaluation.md`.\n")
-    path = out_dir / "report.md"
-    write_text(path, "\n".join(parts))
-    return path
+    write_text(stage("report.md"), "\n".join(parts))
+    return out_dir / "report.md"
