@@ -513,7 +513,8 @@ class DepthRenderer:
             i3 = b3.view(torch.int32)  # converted in place: less memory to stream
             ix, iy, iz = i3.unbind(0)
             for _ in range(steps):
-                torch.mul(d3, kk, out=b3).add_(q0)  # the float ops of _march
+                # the op of _march: a fused multiply-add (CUDA) rounds once, mul + add twice
+                torch.addcmul(q0, d3, kk, out=b3)
                 i3.copy_(b3)  # truncation: floor for coordinates > -1 (the skip cap)
                 flat = iz.add_(iy, alpha=sy).add_(ix, alpha=sx)
                 torch.index_select(stop, 0, flat, out=s)
