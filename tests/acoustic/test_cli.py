@@ -156,3 +156,14 @@ def test_config_file_mode_is_kept_unless_overridden(tmp_path, oasis_tank, carved
     assert res.exit_code == 0, res.output
     stats = json.loads((tmp_path / "b" / "acoustic_stats.json").read_text())
     assert stats["mode"] == "exact" and stats["voxel_size"] == 0.1
+
+
+@pytest.mark.parametrize("bad", ["nan", "inf", "0", "2"])
+def test_bad_voxel_size_fails_before_the_read(tmp_path, bad):
+    from sonar_mast3r.errors import ConfigError
+
+    # a dataset that does not exist: the option must be refused first
+    res = run(
+        "acoustic", str(tmp_path / "missing"), "--out", str(tmp_path / "o"), "--voxel-size", bad
+    )
+    assert isinstance(res.exception, ConfigError) and "--voxel-size" in str(res.exception)

@@ -52,7 +52,11 @@ class CarveConfig(BaseModel):
 
     mode: CarveMode = "exact"
     voxel_size: float | None = Field(
-        None, gt=0.0, le=1.0, description="metres; None: 0.05 (exact), 10 range bins (reference)"
+        None,
+        gt=0.0,
+        le=1.0,
+        allow_inf_nan=False,
+        description="metres; None: 0.05 (exact), 10 range bins (reference)",
     )
     grid_origin: Vec3 | None = Field(None, description="world min corner, metres")
     grid_size: Vec3 | None = Field(

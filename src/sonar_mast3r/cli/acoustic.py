@@ -57,7 +57,7 @@ def acoustic(
     """
     from sonar_mast3r.acoustic.carve import CarveConfig
     from sonar_mast3r.acoustic.mesh import MESH_FORMATS, export_mesh, grid_to_mesh
-    from sonar_mast3r.errors import ConfigError, DatasetError
+    from sonar_mast3r.errors import ConfigError, DatasetError, validation_problems
     from sonar_mast3r.io.atomic import check_output_dir, staged_outputs, write_json
     from sonar_mast3r.io.loader import detect_layout, load_dataset, reader_options
     from sonar_mast3r.runtime import resolve_device
@@ -69,6 +69,11 @@ def acoustic(
     # everything that can fail on the options fails before the (long) read
     check_output_dir(out)
     file_cfg = CarveConfig.from_yaml(config) if config is not None else None
+    if voxel_size is not None:
+        try:
+            CarveConfig(voxel_size=voxel_size)
+        except ValueError as exc:  # pydantic's ValidationError
+            raise ConfigError(f"--voxel-size {voxel_size}: {validation_problems(exc)}") from None
     if device is not None:
         resolve_device(device)
     layout = detect_layout(dataset)
