@@ -280,3 +280,40 @@ def test_frames_without_acoustic_scale_take_it_from_the_keyframe(seed) -> None:
     res = run_offline(pipe, ds.optical.frames)
     assert not any(r.mode == "dropped" for r in res if r.index in blind)
     assert np.all(np.abs(keyframe_errors(pipe, ds)["ratio"] - 1) < 0.02)
+
+
+def test_non_finite_backend_outputs_weigh_nothing() -> None:
+    """A backend that returns NaN / inf for some pixels (e.g. a half-precision overflow):
+    those pixels get zero confidence and a finite filler, so the map stays finite and
+    metric, and finite predictions pass unchanged."""
+    from sonar_mast3r.fusion.pipeline import finite_prediction
+
+    pipe, ds = build()
+    inner = pipe.model.predict_encoded
+
+    def broken(enc_i, enc_j, T_ij=None, K=None):
+        pred = inner(enc_i, enc_j, T_ij, K)
+        pred.X_ii[:, :8, :12] = float("nan")  # a corner of points
+        pred.C_j[:, -5:, :] = float("inf")  # a band of confidences
+        pred.D_i[:, 20:24, 30:40, 0] = float("nan")  # a patch of descriptors
+        return pred
+
+    pipe.model.predict_encoded = broken
+    res = run_offline(pipe, ds.optical.frames)
+    assert len(pipe.map) >= 2 and res[0].mode == "keyframe"
+    for kf in pipe.map.keyframes:
+        assert torch.isfinite(kf.X).all() and torch.isfinite(kf.C).all()
+    pts, _, _ = pipe.point_cloud()
+    assert len(pts) > 1000 and np.isfinite(pts).all()
+    assert np.all(np.abs(keyframe_errors(pipe, ds)["ratio"] - 1) < 0.02)
+
+    pred = broken(pipe.map.keyframes[0].enc, pipe.map.keyframes[0].enc)[0]
+    fixed = finite_prediction(pred)
+    assert float(fixed.C_i[:8, :12].max()) == 0.0 and float(fixed.Q_i[20:24, 30:40].max()) == 0.0
+    assert float(fixed.C_j[-5:].max()) == 0.0
+    good = torch.ones_like(pred.C_i, dtype=torch.bool)
+    good[:8, :12] = good[20:24, 30:40] = False
+    assert torch.equal(fixed.C_i[good], pred.C_i[good])  # the rest untouched
+    assert all(torch.isfinite(getattr(fixed, n)).all() for n in ("X_ii", "X_ji", "D_i", "C_j"))
+    ok = inner(pipe.map.keyframes[0].enc, pipe.map.keyframes[0].enc)[0]
+    assert finite_prediction(ok) is ok

@@ -63,6 +63,43 @@ AcousticDepth = Callable[[PinholeCamera, np.ndarray], torch.Tensor]
 STAGES = ("rectify", "encode", "acoustic", "predict", "scale", "match", "fuse", "graph", "total")
 
 
+def finite_prediction(pred: PairPrediction) -> PairPrediction:
+    """``pred`` (one pair, unbatched) with every non-finite output made harmless.
+
+    A pixel whose point, confidence, descriptor or descriptor confidence is NaN or infinite
+    (e.g. a half-precision overflow) gets confidence 0 and descriptor confidence 0, below
+    every gate (Ω_D', Ω_M', export, the graph), so it weighs nothing in a keyframe average;
+    its point becomes the median of the finite points, its descriptor zeros, so that no NaN
+    reaches the matching or the map. Finite predictions are returned unchanged.
+    """
+    sides = []
+    changed = False
+    for X, C, D, Q in (
+        (pred.X_ii, pred.C_i, pred.D_i, pred.Q_i),
+        (pred.X_ji, pred.C_j, pred.D_j, pred.Q_j),
+    ):
+        ok_x = torch.isfinite(X).all(-1)
+        ok = ok_x & torch.isfinite(C) & torch.isfinite(D).all(-1) & torch.isfinite(Q)
+        if bool(ok.all()):
+            sides.append((X, C, D, Q))
+            continue
+        changed = True
+        fill = X[ok_x].median(0).values if bool(ok_x.any()) else X.new_tensor([0.0, 0.0, 1.0])
+        bad = ~ok
+        sides.append(
+            (
+                torch.where(bad[..., None], fill, X),
+                torch.where(bad, torch.zeros_like(C), C),
+                torch.where(bad[..., None], torch.zeros_like(D), D),
+                torch.where(bad, torch.zeros_like(Q), Q),
+            )
+        )
+    if not changed:
+        return pred
+    (X_ii, C_i, D_i, Q_i), (X_ji, C_j, D_j, Q_j) = sides
+    return PairPrediction(X_ii, X_ji, C_i, C_j, D_i, D_j, Q_i, Q_j)
+
+
 class GridDepth:
     """``F_D`` from an acoustic occupancy grid.
 
@@ -308,7 +345,7 @@ class Pipeline:
             K = self.K
         with torch.inference_mode():
             pred = self.model.predict_encoded(enc_i, enc_j, T_ij, K)
-        return pred.to(self.device, torch.float32)[0]
+        return finite_prediction(pred.to(self.device, torch.float32)[0])
 
     def _scale(self, X_ii: torch.Tensor, C_ii: torch.Tensor, D_A: torch.Tensor):
         s = self.config.scale
