@@ -39,6 +39,7 @@ from sonar_mast3r.fusion import sim3
 from sonar_mast3r.fusion.config import FusionConfig
 from sonar_mast3r.fusion.graph import Factor, FactorGraph, GraphNode, GraphParams
 from sonar_mast3r.fusion.matching import MatchingParams, match, stride_queries
+from sonar_mast3r.fusion.pipeline import finite_prediction
 from sonar_mast3r.io.atomic import write_json, write_text
 from sonar_mast3r.io.camera import CameraFrame, CameraModel
 from sonar_mast3r.models.base import EncodedImage, PointmapModel
@@ -184,7 +185,7 @@ class OpticalOnlySLAM:
             K = self.K
         with torch.inference_mode():
             pred = self.model.predict_encoded(enc_i, enc_j, T_ij, K)
-        return pred.to(self.device, torch.float32)[0]
+        return finite_prediction(pred.to(self.device, torch.float32)[0])  # as the fusion does
 
     def _match(self, pred, C_ref_canon: torch.Tensor):
         """Keyframe-side queries of X_ji matched into X_ii (frame i = the query's partner)."""
