@@ -211,7 +211,8 @@ def _run_record(
     fallback: AcousticPoints | None,
 ) -> dict[str, Any]:
     """The content of ``run.json``: versions, configuration, totals and timings."""
-    processed = [r for r in pipe.results if r.mode != "dropped"]
+    # frames that cost time: a frame dropped after its prediction (no verified scale) counts
+    processed = [r for r in pipe.results if r.mode != "dropped" or r.ms.get("total")]
     ms_total = sum(r.ms.get("total", 0.0) for r in processed)
     stage_ms: dict[str, float] = {}
     for r in processed:
