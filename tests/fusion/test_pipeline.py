@@ -253,7 +253,8 @@ class _BlindDepth:
 def test_frames_without_acoustic_scale_take_it_from_the_keyframe(seed) -> None:
     """A reused s_m belongs to another pair (the double draws each pair's scale at random):
     s_p against the metric keyframe must then carry the whole correction, beyond sp_range,
-    and a frame that neither the sonar nor the keyframe scaled is not fused at all."""
+    and a frame that neither the sonar nor the keyframe scaled is not fused at all (only a
+    recovery reference)."""
     blind = set(range(6, 12))
     pipe, ds = build(seed=seed)
     pipe.acoustic_depth = _BlindDepth(pipe.acoustic_depth, blind)
@@ -269,8 +270,11 @@ def test_frames_without_acoustic_scale_take_it_from_the_keyframe(seed) -> None:
     pipe, ds = build(config=cfg, seed=seed)
     pipe.acoustic_depth = _BlindDepth(pipe.acoustic_depth, blind)
     res = run_offline(pipe, ds.optical.frames)
-    assert all(r.mode == "dropped" for r in res if r.index in blind)
+    # kept as recovery references (to match against), never fused nor keyframes
+    assert all(r.mode == "recovery" and "not fused" in r.note for r in res if r.index in blind)
     assert all(k.frame_index not in blind for k in pipe.map.keyframes)
+    after = [r for r in res if r.index > max(blind)]
+    assert any(r.mode == "keyframe" for r in after)  # tracking resumes after the gap
     err = keyframe_errors(pipe, ds)
     assert np.all(np.abs(err["ratio"] - 1) < 0.02), err["ratio"]
     # a metric backend (scale 1 by construction) may reuse s_m: the frames are still fused
@@ -278,7 +282,7 @@ def test_frames_without_acoustic_scale_take_it_from_the_keyframe(seed) -> None:
     pipe.model.scale_range, pipe.model.metric = (1.0, 1.0), True
     pipe.acoustic_depth = _BlindDepth(pipe.acoustic_depth, blind)
     res = run_offline(pipe, ds.optical.frames)
-    assert not any(r.mode == "dropped" for r in res if r.index in blind)
+    assert not any(r.note and "not fused" in r.note for r in res if r.index in blind)
     assert np.all(np.abs(keyframe_errors(pipe, ds)["ratio"] - 1) < 0.02)
 
 

@@ -42,6 +42,10 @@ class FrameState:
     keyframe_id: int | None = None
     D_A: torch.Tensor | None = None
     """Acoustic depth (H, W) rendered at ``T_WC`` (kept for keyframes: edge scale estimates)."""
+    scale_verified: bool = True
+    """False when neither the sonar (``s_m``) nor a keyframe (``s_p``) checked the scale of
+    ``X`` (a non-metric backend reusing another pair's ``s_m``): such a frame is only a
+    recovery reference, never a keyframe, and no other frame's ``s_p`` is fitted against it."""
     W: torch.Tensor | None = None
     """(n,) weight of ``X`` in the running average when a confidence floor is set (the sum of
     the observations' ``C - floor``); ``None`` until the first such update."""

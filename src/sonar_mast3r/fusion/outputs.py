@@ -211,8 +211,7 @@ def _run_record(
     fallback: AcousticPoints | None,
 ) -> dict[str, Any]:
     """The content of ``run.json``: versions, configuration, totals and timings."""
-    # frames that cost time: a frame dropped after its prediction (no verified scale) counts
-    processed = [r for r in pipe.results if r.mode != "dropped" or r.ms.get("total")]
+    processed = [r for r in pipe.results if r.mode != "dropped"]
     ms_total = sum(r.ms.get("total", 0.0) for r in processed)
     stage_ms: dict[str, float] = {}
     for r in processed:

@@ -559,7 +559,8 @@ class Pipeline:
         s_p, refined = 1.0, False
         n_omega = int(omega.sum())
         sc = self.config.scale
-        if n_omega >= sc.min_matches:
+        # a recovery reference whose own scale was never verified cannot verify this one
+        if n_omega >= sc.min_matches and ref.scale_verified:
             cand = refine_scale(
                 ref.X[q][omega].double(),
                 X_ff[idx][omega].double(),
@@ -575,15 +576,10 @@ class Pipeline:
         r.s_p = s_p
         s = s_p  # X_ff, X_kf already carry s_m
         timer.lap("match")
-        if not (scale_known or refined):
-            # Neither the sonar nor the keyframe verified this pair's scale: fusing it, or
-            # keeping it as a keyframe or recovery reference, would carry an arbitrary scale.
-            r.mode = "dropped"
-            r.note = "no acoustic scale and no scale refinement: not fused"
-            if a_match < th.tau_r:
-                self.mode = "recovery"
-            timer.lap("fuse")
-            return r
+        # Neither the sonar nor the keyframe verified an unverified pair's scale: it is not
+        # fused and starts no keyframe (its scale is another pair's), but it stays a recovery
+        # reference to match against, or recovery would only have stale ones.
+        verified = scale_known or refined
         info.X_f, info.C_f = s * X_ff, C_ff
         info.matches_ref, info.matches_frame = q[omega], idx[omega]
         info.reference_image = ref.image
@@ -601,11 +597,14 @@ class Pipeline:
             C_ff.clone(),
             s_m=s_m,
             s_p=s_own,
+            scale_verified=verified,
         )
-        if a_match < th.tau_r:
+        if a_match < th.tau_r or not verified:
             self.mode = "recovery"
             self.recent.append(state)
             r.mode = "recovery"
+            if not verified:
+                r.note = "no acoustic scale and no scale refinement: not fused"
             timer.lap("fuse")
             return r
         new_kf = False
