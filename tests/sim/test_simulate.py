@@ -64,6 +64,16 @@ def test_same_seed_same_bytes_and_sweep_reuse(tmp_path):
     assert h.metadata["ntu"] == PRESET_NTU["H"] and h.metadata["preset"] == "H"
 
 
+def test_negative_seed_works_like_its_32_bit_stream():
+    """Every stream takes the seed as 32 bits (scene.stream), the sensor PRNU and the sonar's
+    per-device gains too: a negative seed renders (it raised ValueError) and equals 2**32 - 1."""
+    mini = {**MINI, "camera_frames": 1, "sonar_frames": 1}
+    a = simulate(load_config("tiny", **mini, seed=-1))
+    b = simulate(load_config("tiny", **mini, seed=2**32 - 1))
+    np.testing.assert_array_equal(a.optical.frames[0].image, b.optical.frames[0].image)
+    np.testing.assert_array_equal(a.acoustic.frames[0].image, b.acoustic.frames[0].image)
+
+
 def test_turbid_gap_only_changes_those_frames():
     cfg = load_config("tiny", **MINI)
     gap = cfg.with_updates(**{"camera.turbid_gaps": [{"start": 1, "stop": 3, "ntu": 12.0}]})

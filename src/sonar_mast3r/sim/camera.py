@@ -165,8 +165,9 @@ class CameraRenderer:
         #: radiance of a rho=0.3 card at 0.5 m in clear water (green): the sensor reference
         self.L_ref = float(0.3 / math.pi * e_card[1] * math.exp(-clear.c[1] * 0.5))
         self.E_ref = e_card * np.exp(-clear.c * 0.0)
+        # the seed as 32 bits, like scene.stream (a negative seed is valid there)
         self.prnu = 1.0 + cfg.camera.sensor.prnu * np.random.default_rng(
-            [cfg.seed, 7919]
+            [int(cfg.seed) & 0xFFFFFFFF, 7919]
         ).standard_normal(self.rays.shape[:2]).astype(np.float32)
 
     # ------------------------------------------------------------------ geometry

@@ -106,7 +106,8 @@ class SonarRenderer:
         self._range_kernel = rk / rk.sum()
         r = self.geometry.ranges()
         self.tvg = (r**2 * np.exp(4 * self.alpha_np * r)).astype(np.float64)
-        dev = np.random.default_rng([cfg.seed, 104729])  # the "device": fixed per seed
+        # the "device": fixed per seed (as 32 bits, like scene.stream)
+        dev = np.random.default_rng([int(cfg.seed) & 0xFFFFFFFF, 104729])
         self.nf_gain = 1.0 + 0.3 * dev.uniform(-1, 1, nb)
         self.I_ref = self._calibrate()
 

@@ -83,6 +83,10 @@ class RerunObserver:
 
         s = float(np.cbrt(abs(np.linalg.det(T[:3, :3]))))
         self.rec.log(path, rr.Transform3D(translation=T[:3, 3], mat3x3=T[:3, :3] / s))
+        # rerun's pixel space has pixel centres at +0.5 (its default principal point is W / 2);
+        # ours (OpenCV) at integers: shift the principal point so the frustum matches the image
+        K = np.array(K, dtype=np.float64, copy=True)
+        K[:2, 2] += 0.5
         self.rec.log(
             path,
             rr.Pinhole(
@@ -114,8 +118,9 @@ class RerunObserver:
             if len(mr) > MAX_MATCH_LINES:
                 sel = np.linspace(0, len(mr) - 1, MAX_MATCH_LINES).astype(int)
                 mr, mf = mr[sel], mf[sel]
-            a = np.stack((mr % W, mr // W), -1).astype(np.float32)
-            b = np.stack((mf % W + W, mf // W), -1).astype(np.float32)
+            # pixel index -> rerun 2-D coordinates of that pixel's centre (+0.5)
+            a = np.stack((mr % W, mr // W), -1).astype(np.float32) + 0.5
+            b = np.stack((mf % W + W, mf // W), -1).astype(np.float32) + 0.5
             rec.log("matches/lines", rr.LineStrips2D(np.stack((a, b), 1), colors=[40, 220, 90]))
         r = pipeline.results[-1] if pipeline.results else None
         if r is not None:
