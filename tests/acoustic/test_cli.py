@@ -167,3 +167,29 @@ def test_bad_voxel_size_fails_before_the_read(tmp_path, bad):
         "acoustic", str(tmp_path / "missing"), "--out", str(tmp_path / "o"), "--voxel-size", bad
     )
     assert isinstance(res.exception, ConfigError) and "--voxel-size" in str(res.exception)
+
+
+def test_render_depth_options_reach_the_renderer(tmp_path, oasis_tank, carved):
+    """--z-depth, --subvoxel and --max-range give the renderer's output for those settings
+    (and not the default one)."""
+    from sonar_mast3r.acoustic.render import DepthRenderer
+    from sonar_mast3r.io.oasis import read_oasis
+
+    opts = ("--scale", "0.05", "--z-depth", "--subvoxel", "--max-range", "1.2")
+    args = ("render-depth", str(oasis_tank), "--acoustic", str(carved), "--out", str(tmp_path))
+    res = run(*args, *opts)
+    assert res.exit_code == 0, res.output
+    stats = json.loads((tmp_path / "depth_stats.json").read_text())
+    assert stats["z_depth"] is True and stats["subvoxel"] is True
+    got = np.asarray(Image.open(tmp_path / "depth_0000.png"), dtype=np.float64)
+    optical = read_oasis(oasis_tank, max_frames=1).optical
+    frame, cam = optical.frames[0], optical.camera.scaled(80, 60)
+    r = DepthRenderer(OccupancyGrid.load(carved), cam)
+    want = r.render(frame.pose, z_depth=True, subvoxel=True, max_range=1.2).cpu().numpy()
+    plain = r.render(frame.pose).cpu().numpy()
+    hit = np.isfinite(want)
+    assert hit.any() and (np.isfinite(plain) & (plain > 1.25) & ~hit).any()  # cut by range
+    np.testing.assert_array_equal(got[~hit], 0)
+    np.testing.assert_allclose(got[hit], np.round(want[hit] * 1000), atol=0.5)
+    both = hit & np.isfinite(plain)
+    assert np.abs(want[both] - plain[both]).max() > 0.005  # the options changed the depths

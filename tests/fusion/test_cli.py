@@ -314,3 +314,26 @@ def test_execute_refuses_bad_frame_counts_and_speeds(tmp_path, kwargs, what):
 
     with pytest.raises(ConfigError, match="speed"):
         run_realtime(None, [], speed=0.0)  # type: ignore[arg-type]
+
+
+def test_cli_realtime_replay_drops_what_it_cannot_keep_up_with(on_disk, tmp_path, monkeypatch):
+    """`run --realtime --speed 1000`: the frames are replayed 1000x faster than recorded, so
+    the pipeline cannot keep up and records the frames it skipped; run.json says so."""
+    ds_path, grid_dir, cfg_path = on_disk
+    ds = load_dataset(ds_path)
+    cfg = load_fusion_config(cfg_path)
+    monkeypatch.setattr(run_cli, "build_backend", lambda *a, **k: _double_for(ds, cfg))
+    out = tmp_path / "rt"
+    args = ["run", str(ds_path), "--acoustic", str(grid_dir), "--out", str(out)]
+    args += ["--config", str(cfg_path), "--device", "cpu", "--realtime", "--speed", "1000"]
+    result = CliRunner().invoke(build_app(), args)
+    assert result.exit_code == 0, result.output
+    run = json.loads((out / "run.json").read_text())
+    assert run["realtime"] is True and run["speed"] == 1000.0
+    lines = [json.loads(x) for x in (out / "frames.jsonl").read_text().splitlines()]
+    assert [x["index"] for x in lines] == list(range(16))  # every frame has a record
+    dropped = [x for x in lines if x["mode"] == "dropped"]
+    assert dropped and all("real time" in x["note"] for x in dropped)
+    assert lines[-1]["mode"] != "dropped"  # the newest frame is always processed
+    bad = CliRunner().invoke(build_app(), [*args[:-1], "0"])
+    assert bad.exit_code == 2 and "speed" in bad.output  # refused by the option range
