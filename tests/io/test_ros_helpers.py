@@ -69,6 +69,12 @@ class BagSpec:
     shuffle_sonar_stamps: bool = False
     camera_frame: str = "camera_optical"
     extra_sonar_topic: bool = False
+    receive_delay: float = 0.0
+    """Sensor messages (sonar, camera, CameraInfo) reach the bag this many seconds after their
+    header stamp (TF arrives on time): header stamps and receive times differ."""
+    camera_info_topic: str = "/camera/camera_info"
+    decoy_camera_info: str | None = None
+    """Another CameraInfo topic, with other intrinsics (focal lengths doubled)."""
 
 
 @dataclass
@@ -124,8 +130,8 @@ def _tfmsg(store, ros1: bool, items: list[tuple[float, str, str, np.ndarray]]):
     return Ty["tf2_msgs/msg/TFMessage"](transforms=out)
 
 
-def _camera_info(store, ros1: bool, t: float, spec: BagSpec, truth: BagTruth):
-    fx, fy, cx, cy = truth.K
+def _camera_info(store, ros1: bool, t: float, spec: BagSpec, truth: BagTruth, K=None):
+    fx, fy, cx, cy = K or truth.K
     w, h = truth.size
     K = np.array([fx, 0, cx, 0, fy, cy, 0, 0, 1], dtype=np.float64)
     R = np.eye(3).reshape(-1)
@@ -295,13 +301,25 @@ def write_bag(dest: Path, spec: BagSpec, rng_seed: int = 0) -> BagTruth:
         msgs.append(
             (
                 float(tc[0]) if spec.camera_info else -1.0,
-                "/camera/camera_info",
+                spec.camera_info_topic,
                 "sensor_msgs/msg/CameraInfo",
                 _camera_info(store, ros1, float(tc[0]), spec, truth),
             )
         )
+        if spec.decoy_camera_info:
+            fx, fy, cx, cy = truth.K
+            msgs.append(
+                (
+                    float(tc[0]),
+                    spec.decoy_camera_info,
+                    "sensor_msgs/msg/CameraInfo",
+                    _camera_info(store, ros1, float(tc[0]), spec, truth, (2 * fx, 2 * fy, cx, cy)),
+                )
+            )
 
     msgs = [m for m in msgs if m[0] >= 0]  # (-1: a message left out)
+    if spec.receive_delay:
+        msgs = [(t + spec.receive_delay * (not m.startswith("/tf")), m, *r) for t, m, *r in msgs]
     msgs.sort(key=lambda m: m[0])
     conns = {}
     with _open_writer(path, spec.storage, spec.compression) as writer:

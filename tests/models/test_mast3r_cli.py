@@ -137,3 +137,65 @@ def test_download_is_verified_before_it_is_put_in_place(tmp_path):
         assert got.read_bytes() == b"not a checkpoint" and seen and not seen[0].exists()
     finally:
         server.shutdown()
+
+
+def test_fetch_url_and_timeout(app, tmp_path, monkeypatch):
+    """--url is where the file comes from, --timeout bounds the wait for a silent server.
+    Loopback only: an ignored --url would go to a refused local port, not the internet."""
+    import contextlib
+    import http.server
+    import threading
+    import time
+
+    from sonar_mast3r.models.mast3r import fetch as fetch_mod
+
+    monkeypatch.setattr(fetch_mod, "OFFICIAL_URL", "http://127.0.0.1:9/official.pth")
+    checked = []
+
+    def fake_verify(path, name):  # the official architecture check needs the real weights
+        checked.append(Path(path).read_bytes())
+        return 7
+
+    monkeypatch.setattr(cli_checkpoint, "_verify", fake_verify)
+    payload = b"weights from the loopback server"
+
+    class Handler(http.server.BaseHTTPRequestHandler):
+        def do_GET(self):
+            if self.path == "/slow.pth":
+                time.sleep(3.0)  # longer than --timeout, far shorter than the default 30 s
+            self.send_response(200)
+            self.send_header("Content-Length", str(len(payload)))
+            self.end_headers()
+            with contextlib.suppress(OSError):  # the client may have given up
+                self.wfile.write(payload)
+
+        def log_message(self, *a):
+            pass
+
+    server = http.server.ThreadingHTTPServer(("127.0.0.1", 0), Handler)
+    server.handle_error = lambda *a: None
+    threading.Thread(target=server.serve_forever, daemon=True).start()
+    base = f"http://127.0.0.1:{server.server_address[1]}"
+    try:
+        out = tmp_path / "w.pth"
+        args = ["checkpoint", "fetch", "--accept-licence", "-o", str(out)]
+        res = CliRunner().invoke(app, [*args, "--url", f"{base}/w.pth", "--timeout", "5"])
+        assert res.exit_code == 0, f"{res.output}\n{res.exception!r}"
+        assert out.read_bytes() == payload and checked == [payload]
+        assert "7 tensors" in res.output
+
+        slow = tmp_path / "slow.pth"
+        args = ["checkpoint", "fetch", "--accept-licence", "-o", str(slow)]
+        t0 = time.monotonic()
+        res = CliRunner().invoke(app, [*args, "--url", f"{base}/slow.pth", "--timeout", "0.5"])
+        elapsed = time.monotonic() - t0
+        assert isinstance(res.exception, CheckpointError), res.output
+        assert f"{base}/slow.pth" in str(res.exception)
+        assert elapsed < 2.5  # gave up after --timeout, before the server answered
+        assert not slow.exists() and len(checked) == 1
+
+        res = CliRunner().invoke(app, [*args, "--url", f"{base}/w.pth", "--timeout", "0"])
+        assert isinstance(res.exception, ConfigError) and "--timeout" in str(res.exception)
+    finally:
+        server.shutdown()
+        server.server_close()

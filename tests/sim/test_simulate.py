@@ -236,3 +236,33 @@ def test_random_layout_places_all_ten_objects_within_the_constraints():
     sq = np.array([[0.0, 0.0], [1.0, 0.0], [1.0, 1.0], [0.0, 1.0]])
     assert _polygon_gap(sq, sq + np.array([1.5, 0.0])) == pytest.approx(0.5)
     assert _polygon_gap(sq, sq + np.array([0.5, 0.5])) == 0.0
+
+
+def test_cli_simulate_layout(tmp_path, capsys):
+    """--layout random moves the objects off the default layout; --layout default keeps them."""
+    from sonar_mast3r.cli.main import main
+    from sonar_mast3r.io.native import read_native
+    from sonar_mast3r.sim.scene import DEFAULT_LAYOUT
+
+    tiny = ["--preset", "A", "--config", "tiny", "--camera-frames", "1", "--sonar-frames", "1"]
+    tiny += ["--resolution", "32x24", "--set", "scene.objects=[brick,mug]"]
+    tiny += ["--set", "sonar.el_rays=8", "--set", "ground_truth.voxel_size_m=0.05"]
+    centres = {}
+    for layout in ("default", "random"):
+        out = tmp_path / layout
+        with pytest.raises(SystemExit) as e:
+            main(["simulate", *tiny, "--layout", layout, "--out", str(out)])
+        assert e.value.code == 0
+        ds = read_native(out)
+        assert ds.metadata["sim"]["config"]["scene"]["layout"] == layout
+        centres[layout] = {o.name: o.center[:2] for o in ds.ground_truth.objects}
+    assert sorted(centres["random"]) == ["brick", "mug"]
+    for name in ("brick", "mug"):
+        home = np.array(DEFAULT_LAYOUT[name][:2])
+        assert np.linalg.norm(centres["default"][name] - home) < 0.02, name
+        assert np.linalg.norm(centres["random"][name] - home) > 0.05, name
+    capsys.readouterr()
+    with pytest.raises(SystemExit) as e:
+        main(["simulate", *tiny, "--layout", "grid", "--out", str(tmp_path / "bad")])
+    assert e.value.code == 2 and "--layout" in capsys.readouterr().err
+    assert not (tmp_path / "bad").exists()

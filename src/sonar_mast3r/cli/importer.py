@@ -72,7 +72,9 @@ def import_recording(
     stride: int = typer.Option(1, min=1, help="Keep every N-th sensor message."),
     max_frames: int | None = typer.Option(None, min=1, help="Keep at most N frames per sensor."),
     trajectory: Path | None = typer.Option(
-        None, help="Oculus logs: TUM file of sonar-to-world poses on the log's clock."
+        None,
+        help="Oculus logs: TUM file of sonar-to-world poses on the log's clock (plus "
+        "--sonar-offset, as the pings).",
     ),
     identity_poses: bool = typer.Option(
         False, "--identity-poses", help="Oculus logs: no trajectory, write identity poses."
@@ -105,6 +107,40 @@ def import_recording(
     check_target(out, overwrite)  # fail before a long read, not after it
     from sonar_mast3r.io.sync import SyncConfig
 
+    oculus = suffix == ".oculus"
+    given = {  # option -> whether it was set; each applies to one kind of source only
+        "--sonar-topic": sonar_topic is not None,
+        "--camera-topic": camera_topic is not None,
+        "--camera-info-topic": camera_info_topic is not None,
+        "--base-frame": base_frame is not None,
+        "--sonar-frame": sonar_frame is not None,
+        "--camera-frame": camera_frame is not None,
+        "--wrist-frame": wrist_frame is not None,
+        "--sonar-axes": sonar_axes != "auto",
+        "--camera-axes": camera_axes != "optical",
+        "--camera-offset": camera_offset != 0.0,
+        "--receive-time": receive_time,
+        "--sonar-image-order": sonar_image_order != "range_major",
+        "--ignore-distortion": ignore_distortion,
+        "--no-sonar": no_sonar,
+        "--no-camera": no_camera,
+    }
+    ros_only = [k for k, v in given.items() if v]
+    oculus_only = [
+        k for k, v in (("--trajectory", trajectory), ("--identity-poses", identity_poses)) if v
+    ]
+    if oculus and ros_only:
+        raise ConfigError(
+            f"{', '.join(ros_only)}: ROS options; an Oculus log ({source.name}) has a sonar only, "
+            "timed on its own clock (--sonar-offset, --trajectory apply)"
+        )
+    if not oculus and oculus_only:
+        raise ConfigError(
+            f"{', '.join(oculus_only)}: options for Oculus .oculus logs; a ROS recording takes "
+            "its poses from TF"
+        )
+    if trajectory is not None and identity_poses:
+        raise ConfigError("give --trajectory or --identity-poses, not both")
     if elevation_aperture is not None and not 0.0 < elevation_aperture < 180.0:
         raise ConfigError(
             f"--elevation-aperture must be in (0, 180) degrees, got {elevation_aperture}"
@@ -117,7 +153,7 @@ def import_recording(
         raise ConfigError(f"invalid import option: {exc}") from None
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
-        if suffix == ".oculus":
+        if oculus:
             import math
 
             from sonar_mast3r.io.oculus import read_oculus
