@@ -7,7 +7,7 @@ import pytest
 import torch
 
 from sonar_mast3r.acoustic.render import DepthRenderer, render_depth, skip_table
-from sonar_mast3r.errors import ConfigError
+from sonar_mast3r.errors import ConfigError, PoseError
 from sonar_mast3r.io.camera import FisheyeCamera, PinholeCamera
 from sonar_mast3r.io.grid import OccupancyGrid
 
@@ -300,7 +300,7 @@ def test_ray_leaving_the_grid_on_a_voxel_plane_and_max_range_at_a_sample():
     assert render_depth(g, cam, down, max_range=0.3).numpy()[2, 2] == pytest.approx(0.3)
     assert np.isnan(render_depth(g, cam, down, max_range=0.29).numpy()[2, 2])
     down[0, 3] = np.nan
-    with pytest.raises(ValueError, match="NaN"):
+    with pytest.raises(PoseError, match="NaN"):
         render_depth(g, cam, down)
 
 

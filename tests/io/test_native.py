@@ -273,11 +273,9 @@ def test_writer_rejects_bad_frames(tmp_path):
     ds.metadata["bad"] = object()
     with pytest.raises(DatasetError, match="JSON"):
         write_native(ds, tmp_path / "d")
-    ds = make_dataset(tmp_path)  # a geometry the reader would refuse: refused before writing
-    ds.acoustic.geometry = dataclasses.replace(ds.acoustic.geometry, elevation_aperture=-0.1)
-    with pytest.raises(DatasetError, match="invalid sonar geometry: elevation_aperture"):
-        write_native(ds, tmp_path / "e")
-    assert not (tmp_path / "e").exists()
+    ds = make_dataset(tmp_path)  # a geometry the reader would refuse cannot even be built
+    with pytest.raises(DatasetError, match="elevation_aperture"):
+        dataclasses.replace(ds.acoustic.geometry, elevation_aperture=-0.1)
 
 
 # --- bad files ---------------------------------------------------------------------------

@@ -24,9 +24,10 @@ import math
 import numpy as np
 import torch
 
-from sonar_mast3r.errors import ConfigError
+from sonar_mast3r.errors import ConfigError, PoseError
 from sonar_mast3r.io.camera import CameraModel
 from sonar_mast3r.io.grid import OccupancyGrid
+from sonar_mast3r.io.poses import ROTATION_TOL, validate_pose
 from sonar_mast3r.runtime import resolve_device
 
 _SQRT3 = math.sqrt(3.0)
@@ -254,10 +255,7 @@ class DepthRenderer:
         single = T.ndim == 2
         if single:
             T = T[None]
-        if T.shape[-2:] != (4, 4):
-            raise ValueError(f"T_WC must be (4, 4) or (P, 4, 4), got {tuple(T.shape)}")
-        if not bool(torch.isfinite(T).all()):
-            raise ValueError("T_WC holds NaN or infinite values")
+        check_render_poses(T)
         P = T.shape[0]
         H, W = self.camera.height, self.camera.width
         n = H * W
@@ -575,6 +573,31 @@ class DepthRenderer:
         occ = (self._skip[flat] == 0) & inside & (ends > starts)
         first = torch.where(occ.any(1), occ.to(torch.int8).argmax(1), starts.shape[1] - 1)
         return starts.gather(1, first[:, None])[:, 0]
+
+
+def check_render_poses(T: torch.Tensor) -> None:
+    """Camera-to-world poses (P, 4, 4) must be finite rigid transforms: a scaled or sheared
+    rotation would march rays of the wrong length (wrong depths, no error) and a NaN pose
+    would index outside the grid. :class:`PoseError` names the first bad pose."""
+    if T.ndim != 3 or T.shape[-2:] != (4, 4):
+        shape = tuple(T.shape[1:]) if T.ndim == 3 and T.shape[0] == 1 else tuple(T.shape)
+        raise PoseError("<T_WC>", f"T_WC must be (4, 4) or (P, 4, 4), got {shape}")
+    M = T.detach().to("cpu", torch.float64).numpy()
+    if len(M) == 0:
+        return
+    R = M[:, :3, :3]
+    finite = np.isfinite(M).all(axis=(1, 2))
+    R = np.where(finite[:, None, None], R, 0.0)
+    err = np.abs(np.swapaxes(R, 1, 2) @ R - np.eye(3)).max(axis=(1, 2))
+    ok = (
+        finite
+        & (err <= ROTATION_TOL)
+        & (np.abs(M[:, 3] - [0.0, 0.0, 0.0, 1.0]).max(axis=1) <= 1e-9)
+        & (np.linalg.det(R) > 0)
+    )
+    if not ok.all():
+        k = int(np.argmin(ok))
+        validate_pose(M[k], "<T_WC>", "camera pose" if len(M) == 1 else f"camera pose {k}")
 
 
 def check_max_range(max_range: float | None) -> float | None:

@@ -32,6 +32,8 @@ import numpy as np
 import torch
 import torch.nn.functional as F  # noqa: N812
 
+from sonar_mast3r.acoustic.render import check_render_poses
+from sonar_mast3r.errors import PoseError
 from sonar_mast3r.io.camera import CameraModel
 from sonar_mast3r.io.grid import OccupancyGrid
 from sonar_mast3r.runtime import resolve_device
@@ -109,7 +111,8 @@ class RatioSurfaceRenderer:
         T = torch.as_tensor(np.asarray(T_WC) if not torch.is_tensor(T_WC) else T_WC)
         T = T.to(self.device, torch.float64)
         if T.shape != (4, 4):
-            raise ValueError(f"T_WC must be (4, 4), got {tuple(T.shape)}")
+            raise PoseError("<T_WC>", f"T_WC must be (4, 4), got {tuple(T.shape)}")
+        check_render_poses(T[None])
         H, W = self.camera.height, self.camera.width
         out = torch.full((H * W,), float("nan"), dtype=torch.float32, device=self.device)
         if not self._entry.any_occupied:

@@ -109,6 +109,8 @@ class PreparedGroundTruth:
     def __init__(self, gt: GroundTruth, config: EvalConfig | None = None) -> None:
         import trimesh
 
+        for obj in gt.objects:
+            obj.check()
         self.gt = gt
         self.config = cfg = config or EvalConfig()
         if gt.scene_mesh_path is None:

@@ -273,6 +273,8 @@ def size_table(
     """Measure every GT object in the reconstructed points (N, 3, world frame); ``floor``:
     the true floor heights, if known (else the plane ``cfg.floor_z``)."""
     cfg = cfg or ObjectSizeConfig()
+    for obj in objects:
+        obj.check()
     pts = np.asarray(points, dtype=np.float64).reshape(-1, 3)
     pts = pts[np.all(np.isfinite(pts), axis=1)]
     rows = []

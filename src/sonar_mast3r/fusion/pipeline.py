@@ -238,12 +238,12 @@ class _Timer:
         self._t, self._c = now, cpu
 
 
-def _check_strides(config: FusionConfig, H: int, W: int, acoustic: PinholeCamera) -> None:
-    """Strides that leave too few pixels of an (H, W) camera fail here, not mid-run."""
+def _check_strides(config: FusionConfig, H: int, W: int, n: int) -> None:
+    """Strides that leave too few pixels of an (H, W) camera fail here, not mid-run; ``n``:
+    the acoustic pixels the ``scale.acoustic_stride`` leaves."""
     st = config.matching.query_stride
     if st // 2 >= min(H, W):
         raise ConfigError(f"matching.query_stride {st} leaves no query pixel in a {W}x{H} image")
-    n = acoustic.width * acoustic.height
     if n < config.scale.min_pixels:
         raise ConfigError(
             f"scale.acoustic_stride {config.scale.acoustic_stride} leaves {n} acoustic pixels "
@@ -277,15 +277,16 @@ class Pipeline:
         st = config.scale.acoustic_stride
         self._a_off = st // 2
         c = self.camera
+        aw, ah = len(range(self._a_off, self.W, st)), len(range(self._a_off, self.H, st))
+        _check_strides(config, self.H, self.W, aw * ah)
         self.acoustic_camera = PinholeCamera(
-            len(range(self._a_off, self.W, st)),
-            len(range(self._a_off, self.H, st)),
+            aw,
+            ah,
             c.fx / st,
             c.fy / st,
             (c.cx - self._a_off) / st,
             (c.cy - self._a_off) / st,
         )
-        _check_strides(config, self.H, self.W, self.acoustic_camera)
         m = model.size_multiple
         if self.W % m or self.H % m:
             raise ConfigError(

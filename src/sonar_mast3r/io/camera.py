@@ -14,12 +14,38 @@ All projection math is in torch so the same code runs on CPU and CUDA.
 from __future__ import annotations
 
 import math
+import operator
 from dataclasses import dataclass, replace
 
 import numpy as np
 import torch
 
+from sonar_mast3r.errors import DatasetError
+
 _NEWTON_ITERS = 20
+
+
+def _check_intrinsics(cam: PinholeCamera | FisheyeCamera) -> None:
+    """Refuse a camera whose size or intrinsics no image can have (once, at construction)."""
+    name = type(cam).__name__
+    for key in ("width", "height"):
+        v = getattr(cam, key)
+        try:
+            n = operator.index(v)
+        except TypeError:
+            n = int(v) if isinstance(v, float) and v.is_integer() else None
+        if n is None or n <= 0:
+            raise DatasetError("<camera>", f"{name} {key} must be a positive integer, got {v!r}")
+        object.__setattr__(cam, key, int(n))  # 640.0 -> 640: pixel grids need integers
+    for key in ("fx", "fy", "cx", "cy"):
+        v = getattr(cam, key)
+        try:
+            f = float(v)
+        except (TypeError, ValueError):
+            f = math.nan
+        if not math.isfinite(f) or (key in ("fx", "fy") and f <= 0):
+            want = "a positive, finite focal length in pixels" if key[0] == "f" else "finite"
+            raise DatasetError("<camera>", f"{name} {key} must be {want}, got {v!r}")
 
 
 @dataclass(frozen=True)
@@ -34,6 +60,9 @@ class PinholeCamera:
     cy: float
 
     model = "pinhole"
+
+    def __post_init__(self) -> None:
+        _check_intrinsics(self)
 
     @property
     def K(self) -> np.ndarray:
@@ -102,6 +131,18 @@ class FisheyeCamera:
     k: tuple[float, float, float, float] = (0.0, 0.0, 0.0, 0.0)
 
     model = "fisheye"
+
+    def __post_init__(self) -> None:
+        _check_intrinsics(self)
+        try:
+            k = tuple(float(v) for v in self.k)
+        except (TypeError, ValueError):
+            k = ()
+        if len(k) != 4 or not all(math.isfinite(v) for v in k):
+            raise DatasetError(
+                "<camera>", f"FisheyeCamera k must be 4 finite numbers (k1..k4), got {self.k!r}"
+            )
+        object.__setattr__(self, "k", k)
 
     @property
     def K(self) -> np.ndarray:

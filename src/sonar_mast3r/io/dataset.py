@@ -11,9 +11,13 @@ from typing import Any
 
 import numpy as np
 
+from sonar_mast3r.errors import DatasetError
 from sonar_mast3r.io.camera import CameraFrame, CameraModel
 from sonar_mast3r.io.grid import OccupancyGrid
+from sonar_mast3r.io.poses import validate_pose
 from sonar_mast3r.io.sonar import SonarFrame, SonarGeometry
+
+SIZE_DEFINITIONS = ("obb_max_extent", "diameter")
 
 
 @dataclass(eq=False)
@@ -74,6 +78,39 @@ class ObjectTruth:
     size_axis: int | None = None
     """Box axis along which ``size`` is measured (``None``: the largest extent)."""
     mesh_path: Path | None = None
+
+    def check(self, src: str | Path = "<ground truth>") -> None:
+        """Raise :class:`DatasetError` unless the box and size can be evaluated: a known
+        ``size_definition``, a positive size, finite centre and extents >= 0, a rotation that
+        is a rotation (a scaled one would silently scale every measured size)."""
+        name = self.name
+        if self.size_definition not in SIZE_DEFINITIONS:
+            raise DatasetError(
+                src,
+                f"object {name!r}: size_definition {self.size_definition!r} not in "
+                f"{SIZE_DEFINITIONS}",
+            )
+        try:
+            size = float(self.size)
+        except (TypeError, ValueError):
+            size = float("nan")
+        if not (np.isfinite(size) and size > 0):
+            raise DatasetError(src, f"object {name!r}: size must be positive, got {self.size!r}")
+        c, e = np.asarray(self.center, float), np.asarray(self.extents, float)
+        if c.shape != (3,) or not np.all(np.isfinite(c)):
+            raise DatasetError(src, f"object {name!r}: center must be 3 finite numbers")
+        if e.shape != (3,) or not np.all(np.isfinite(e)) or np.any(e < 0):
+            raise DatasetError(src, f"object {name!r}: extents must be 3 finite numbers >= 0")
+        if self.size_axis is not None and self.size_axis not in (0, 1, 2):
+            raise DatasetError(
+                src, f"object {name!r}: size_axis must be 0, 1, 2 or None, got {self.size_axis!r}"
+            )
+        R = np.asarray(self.rotation, dtype=np.float64)
+        if R.shape != (3, 3):
+            raise DatasetError(src, f"object {name!r}: rotation has shape {R.shape}, expected 3x3")
+        T = np.eye(4)
+        T[:3, :3] = R
+        validate_pose(T, src, f"object {name!r}")
 
 
 @dataclass(eq=False)

@@ -30,6 +30,31 @@ class OccupancyGrid:
     occ_count: np.ndarray | None = None
     """Times each voxel was seen occupied, (X, Y, Z)."""
 
+    def __post_init__(self) -> None:
+        where = "<occupancy grid>"
+        shape = np.shape(self.occupied)
+        if len(shape) != 3:
+            raise DatasetError(where, f"'occupied' has shape {shape}, expected (X, Y, Z)")
+        try:
+            origin = np.asarray(self.origin, dtype=np.float64)
+        except (TypeError, ValueError):
+            origin = np.full(0, np.nan)
+        if origin.shape != (3,) or not np.all(np.isfinite(origin)):
+            raise DatasetError(where, f"origin must be 3 finite numbers, got {self.origin!r}")
+        self.origin = origin
+        try:
+            v = float(self.voxel_size)
+        except (TypeError, ValueError):
+            v = math.nan
+        if not (math.isfinite(v) and v > 0):
+            raise DatasetError(
+                where, f"voxel_size must be a positive length, got {self.voxel_size!r}"
+            )
+        for key in ("obs_count", "occ_count"):
+            c = getattr(self, key)
+            if c is not None and np.shape(c) != shape:
+                raise DatasetError(where, f"{key} has shape {np.shape(c)}, 'occupied' {shape}")
+
     @property
     def shape(self) -> tuple[int, int, int]:
         return tuple(self.occupied.shape)  # type: ignore[return-value]

@@ -69,7 +69,6 @@ FORMAT_VERSION = 1
 META_FILE = "meta.json"
 
 POSE_COLUMNS = ("index", "t", *(f"T{r}{c}" for r in range(3) for c in range(4)))
-SIZE_DEFINITIONS = ("obb_max_extent", "diameter")
 _NAME_RE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]*$")
 
 UNITS = {
@@ -596,25 +595,7 @@ def _check_object(obj: ObjectTruth, src: Any) -> None:
         raise DatasetError(
             src, f"object name {obj.name!r} must be a plain file name [A-Za-z0-9_.-]"
         )
-    if obj.size_definition not in SIZE_DEFINITIONS:
-        raise DatasetError(
-            src,
-            f"object {obj.name!r}: size_definition {obj.size_definition!r} not in "
-            f"{SIZE_DEFINITIONS}",
-        )
-    if not (np.isfinite(obj.size) and obj.size > 0):
-        raise DatasetError(src, f"object {obj.name!r}: size must be positive, got {obj.size!r}")
-    c, e = np.asarray(obj.center, float), np.asarray(obj.extents, float)
-    if c.shape != (3,) or not np.all(np.isfinite(c)):
-        raise DatasetError(src, f"object {obj.name!r}: center must be 3 finite numbers")
-    if e.shape != (3,) or not np.all(np.isfinite(e)) or np.any(e < 0):
-        raise DatasetError(src, f"object {obj.name!r}: extents must be 3 finite numbers >= 0")
-    R = np.asarray(obj.rotation, dtype=np.float64)
-    if R.shape != (3, 3):
-        raise DatasetError(src, f"object {obj.name!r}: rotation has shape {R.shape}, expected 3x3")
-    T = np.eye(4)
-    T[:3, :3] = R
-    validate_pose(T, src, f"object {obj.name!r} rotation")
+    obj.check(src)
 
 
 # --------------------------------------------------------------------------------------------

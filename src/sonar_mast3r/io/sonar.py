@@ -22,6 +22,8 @@ from typing import Literal
 
 import numpy as np
 
+from sonar_mast3r.errors import DatasetError
+
 SonarLayout = Literal["polar", "cartesian"]
 
 
@@ -53,6 +55,34 @@ class SonarGeometry:
     """Optional explicit beam azimuths (n_beams,) in radians, increasing."""
     ranges_table: np.ndarray | None = field(default=None, repr=False)
     """Optional explicit range of each bin (n_ranges,) in metres, increasing."""
+
+    def __post_init__(self) -> None:
+        def bad(problem: str) -> DatasetError:
+            return DatasetError("<sonar geometry>", problem)
+
+        for key in ("n_beams", "n_ranges", "cartesian_width"):
+            v = getattr(self, key)
+            if v is None and key == "cartesian_width":
+                continue
+            if isinstance(v, bool) or not isinstance(v, int | np.integer) or v <= 0:
+                raise bad(f"{key} must be a positive integer, got {v!r}")
+        lo, hi = float(self.min_range), float(self.max_range)
+        if not (math.isfinite(lo) and math.isfinite(hi) and 0 <= lo < hi):
+            raise bad(f"need 0 <= min_range < max_range (metres), got {lo!r} and {hi!r}")
+        fov, el = float(self.azimuth_fov), float(self.elevation_aperture)
+        if not 0 < fov <= 2 * math.pi:
+            raise bad(f"azimuth_fov must be in (0, 2 pi] radians, got {fov!r} (degrees?)")
+        if not 0 < el < math.pi:
+            raise bad(f"elevation_aperture must be in (0, pi) radians, got {el!r} (degrees?)")
+        if self.layout not in ("polar", "cartesian"):
+            raise bad(f"layout must be 'polar' or 'cartesian', got {self.layout!r}")
+        for key, n in (("beam_angles_table", self.n_beams), ("ranges_table", self.n_ranges)):
+            table = getattr(self, key)
+            if table is None:
+                continue
+            a = np.asarray(table, dtype=np.float64)
+            if a.shape != (n,) or not np.all(np.isfinite(a)) or np.any(np.diff(a) <= 0):
+                raise bad(f"{key} must hold {n} finite, strictly increasing values")
 
     @property
     def range_resolution(self) -> float:

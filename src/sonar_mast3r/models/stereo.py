@@ -755,6 +755,11 @@ class StereoModel(PointmapModel):
         """Flow images, descriptors ``D`` and texture weights of (B, 3, H, W) images in [-1, 1]."""
         if img.dim() != 4 or img.shape[1] != 3:
             raise ValueError(f"expected images (B, 3, H, W), got {tuple(img.shape)}")
+        if not img.is_floating_point():
+            raise ValueError(
+                f"expected float images in [-1, 1], got {img.dtype} (bytes 0..255? use "
+                "(x / 255 - 0.5) / 0.5)"
+            )
         cfg = self.config
         gray = to_gray(img)
         _, H, W = gray.shape

@@ -93,11 +93,22 @@ class Rectifier:
 
     def image(self, img: np.ndarray) -> np.ndarray:
         """Rectify + resize a uint8 (H0, W0, 3) image -> (height, width, 3)."""
+        if not isinstance(img, np.ndarray) or img.ndim != 3 or img.shape[2] != 3:
+            got = img.shape if isinstance(img, np.ndarray) else type(img).__name__
+            raise DatasetError(
+                "<image>", f"expected an RGB image (H, W, 3) as a numpy array, got {got}"
+            )
         if img.shape[:2] != (self.source.height, self.source.width):
             raise DatasetError(
                 "<image>",
                 f"image is {img.shape[1]}x{img.shape[0]}, camera model is "
                 f"{self.source.width}x{self.source.height}",
+            )
+        if img.dtype != np.uint8:
+            raise DatasetError(
+                "<image>",
+                f"image has dtype {img.dtype}, expected uint8 (0..255); convert first, e.g. "
+                "(np.clip(img, 0, 1) * 255).astype(np.uint8) for a float image in [0, 1]",
             )
         src = img
         if self._downscale > 1.5:  # pre-blur against aliasing when shrinking a lot
@@ -114,6 +125,10 @@ class Rectifier:
 
         A rectified pixel looks along the same ray as its source point, so ray lengths carry over.
         """
+        shape = (self.source.height, self.source.width)
+        if not isinstance(depth, np.ndarray) or depth.shape != shape:
+            got = depth.shape if isinstance(depth, np.ndarray) else type(depth).__name__
+            raise DatasetError("<depth>", f"depth has shape {got}, camera model needs {shape}")
         return cv2.remap(
             depth.astype(np.float32),
             self.map_x,

@@ -106,6 +106,11 @@ class Mast3rBackend(PointmapModel):
         if not isinstance(img, torch.Tensor) or img.ndim != 4 or img.shape[1] != 3:
             shape = tuple(img.shape) if isinstance(img, torch.Tensor) else type(img).__name__
             raise ValueError(f"expected images (B, 3, H, W) in [-1, 1], got {shape}")
+        if not img.is_floating_point():
+            raise ValueError(
+                f"expected float images in [-1, 1], got {img.dtype} (bytes 0..255? use "
+                "prepare_image, or (x / 255 - 0.5) / 0.5)"
+            )
         return img.to(self.device, torch.float32)
 
     def encode(self, img: torch.Tensor) -> EncodedImage:

@@ -139,6 +139,8 @@ class Mast3rNet(nn.Module):
         P = self.config.patch_size
         if img.ndim != 4 or img.shape[1] != 3:
             raise ValueError(f"expected images (B, 3, H, W), got shape {tuple(img.shape)}")
+        if not img.is_floating_point():
+            raise ValueError(f"expected float images in [-1, 1] (prepare_image), got {img.dtype}")
         B, _, H, W = img.shape
         if H % P or W % P:
             raise ValueError(f"image size {H}x{W} is not a multiple of the patch size {P}")
