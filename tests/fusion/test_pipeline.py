@@ -321,3 +321,18 @@ def test_non_finite_backend_outputs_weigh_nothing() -> None:
     assert all(torch.isfinite(getattr(fixed, n)).all() for n in ("X_ii", "X_ji", "D_i", "C_j"))
     ok = inner(pipe.map.keyframes[0].enc, pipe.map.keyframes[0].enc)[0]
     assert finite_prediction(ok) is ok
+
+
+def test_frames_with_an_invalid_timestamp_are_dropped_with_a_note() -> None:
+    """A NaN or non-numeric timestamp would reach trajectory.tum (which the evaluator then
+    refuses): such a frame is dropped like one with an invalid pose, and the run goes on."""
+    import dataclasses
+
+    pipe, ds = build()
+    frames = list(ds.optical.frames)
+    frames[3] = dataclasses.replace(frames[3], timestamp=float("nan"))
+    frames[5] = dataclasses.replace(frames[5], timestamp="soon")
+    res = run_offline(pipe, frames)
+    assert res[3].mode == "dropped" and "invalid timestamp" in res[3].note
+    assert res[5].mode == "dropped" and res[5].to_json()["timestamp"] is None
+    assert len(pipe.map) >= 2 and all(np.isfinite(k.timestamp) for k in pipe.map.keyframes)

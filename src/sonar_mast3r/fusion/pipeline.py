@@ -409,7 +409,11 @@ class Pipeline:
     # ------------------------------------------------------------------ API
     def drop(self, frame: CameraFrame, note: str = "real time: not processed") -> FrameResult:
         """Record a frame that was not processed (real-time mode falls behind)."""
-        r = FrameResult(frame.index, float(frame.timestamp), "dropped", note=note)
+        try:
+            t = float(frame.timestamp)
+        except (TypeError, ValueError):
+            t = math.nan  # written as null
+        r = FrameResult(frame.index, t, "dropped", note=note)
         self.results.append(r)
         return r
 
@@ -422,6 +426,12 @@ class Pipeline:
             T_Wf = validate_pose(frame.pose, f"frame {frame.index}", "camera pose")
         except PoseError as exc:
             return self.drop(frame, f"invalid pose: {exc.problem}")
+        try:
+            t_ok = math.isfinite(float(frame.timestamp))
+        except (TypeError, ValueError):
+            t_ok = False
+        if not t_ok:  # the trajectory and frames.jsonl are keyed by it
+            return self.drop(frame, f"invalid timestamp {frame.timestamp!r}")
         ref = None if self.mode == "init" else self._reference()
         if ref is not None and self.model.needs_pose:
             skip = self._short_baseline(T_Wf, ref)
