@@ -80,3 +80,5 @@ def test_color_correction_equalizes_luma_only_on_outputs() -> None:
         correct_colors(img, "bogus")
     with pytest.raises(ValueError, match="uint8 RGB"):
         correct_colors(img.astype(np.float32))
+    with pytest.raises(ValueError, match="non-empty"):  # was a raw cv2.error
+        correct_colors(img[:0])

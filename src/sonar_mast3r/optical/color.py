@@ -24,8 +24,10 @@ def correct_colors(
     """
     if mode not in ("equalize", "clahe", "none"):
         raise ValueError(f"colour mode must be equalize, clahe or none, got {mode!r}")
-    if image.dtype != np.uint8 or image.ndim != 3 or image.shape[2] != 3:
-        raise ValueError(f"expected a uint8 RGB image (H, W, 3), got {image.dtype} {image.shape}")
+    if image.dtype != np.uint8 or image.ndim != 3 or image.shape[2] != 3 or image.size == 0:
+        raise ValueError(
+            f"expected a non-empty uint8 RGB image (H, W, 3), got {image.dtype} {image.shape}"
+        )
     if mode == "none":
         return image.copy()
     ycc = cv2.cvtColor(np.ascontiguousarray(image), cv2.COLOR_RGB2YCrCb)
