@@ -28,7 +28,9 @@ def _pair(W: int = 96, H: int = 72):
     return cam, X1, X2, world_descriptors(Pw1), world_descriptors(Pw2)
 
 
-def test_iterative_projection_recovers_correspondences() -> None:
+def _lm_matches():
+    """LM-only matching of the analytic pair: the result, the true float pixels ``uv`` of the
+    queries, the valid interior queries ``v`` and their integer matches ``est`` (u, v)."""
     cam, X1, X2, D1, D2 = _pair()
     H, W = cam.height, cam.width
     params = matching.MatchingParams(radius=0)
@@ -39,9 +41,13 @@ def test_iterative_projection_recovers_correspondences() -> None:
         inside & (uv[:, 0] > 1.5) & (uv[:, 0] < W - 2.5) & (uv[:, 1] > 1.5) & (uv[:, 1] < H - 2.5)
     )
     v = res.valid[0] & interior
-    assert v.float().mean() > 0.6
     lin = res.idx[0][v]
-    est = torch.stack((lin % W, lin // W), -1).double()
+    return res, uv, inside, v, torch.stack((lin % W, lin // W), -1).double()
+
+
+def test_iterative_projection_recovers_correspondences() -> None:
+    res, uv, inside, v, est = _lm_matches()
+    assert v.float().mean() > 0.6
     err = (est + 0.5 - uv[v]).abs().max(-1).values  # integer match = truncation of the float pixel
     assert (err < 1.01).float().mean() > 0.97
     assert not res.valid[0][~inside].any()
@@ -143,17 +149,7 @@ def test_matches_must_be_3d_consistent() -> None:
 def test_integer_match_is_the_floor_of_the_converged_pixel() -> None:
     """Upstream casts the converged float pixel to an integer by truncation: the match is
     floor(u), floor(v) of the true projection (not the nearest pixel)."""
-    cam, X1, X2, D1, D2 = _pair()
-    H, W = cam.height, cam.width
-    params = matching.MatchingParams(radius=0)
-    res = matching.match(X1[None].float(), X2[None].float(), D1[None], D2[None], params=params)
-    uv, inside = cam.project(X2.reshape(-1, 3))
-    interior = (
-        inside & (uv[:, 0] > 1.5) & (uv[:, 0] < W - 2.5) & (uv[:, 1] > 1.5) & (uv[:, 1] < H - 2.5)
-    )
-    v = res.valid[0] & interior
-    lin = res.idx[0][v]
-    est = torch.stack((lin % W, lin // W), -1).double()
+    _, uv, _, v, est = _lm_matches()
     frac = uv[v] - est  # in [0, 1) per axis when est = floor(uv)
     ok = ((frac > -0.02) & (frac < 1.02)).all(-1)
     assert ok.float().mean() > 0.97
@@ -164,8 +160,6 @@ def test_lm_converges_from_a_distant_start() -> None:
     heavily damped start (lambda_init 1e-2, some 25x the Gauss-Newton curvature ~1/f²): the
     damping is divided by 10 after every accepted step, so it fades in a few steps."""
     W, H = 64, 48
-    from sonar_mast3r.io import PinholeCamera
-
     cam = PinholeCamera(W, H, 50.0, 50.0, (W - 1) / 2, (H - 1) / 2)
     rays = cam.rays(dtype=torch.float64).float()[None]  # (1, H, W, 3)
     g = torch.Generator().manual_seed(0)
@@ -179,7 +173,7 @@ def test_lm_converges_from_a_distant_start() -> None:
     ).float()
     shift = torch.tensor([6.3, -4.2]) + torch.rand(n, 2, generator=g) * torch.tensor([2.0, -2.0])
     truth = start + shift
-    K = torch.tensor([[50.0, 0, (W - 1) / 2], [0, 50.0, (H - 1) / 2], [0, 0, 1]])
+    K = torch.as_tensor(cam.K, dtype=torch.float32)
     tg = torch.cat((truth, torch.ones(n, 1)), -1) @ torch.linalg.inv(K).T
     tg = tg / tg.norm(dim=-1, keepdim=True)
     for lam in (1e-8, 1e-2):

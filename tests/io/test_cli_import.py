@@ -21,27 +21,11 @@ from tests.io.test_ros_helpers import (
     T0,
     T_WRIST_CAMERA,
     T_WRIST_SONAR,
-    BagSpec,
     wrist_pose,
-    write_bag,
 )
 
 SONAR_FIX = np.eye(4)
 SONAR_FIX[:3, :3] = SONAR_AXES["projected"]
-
-
-@pytest.fixture(scope="module")
-def bag(tmp_path_factory):
-    """``bag(**spec)``: a recording written once per module (10 sonar, 4 camera frames)."""
-    cache = {}
-
-    def get(**kw):
-        spec = BagSpec(**kw)
-        if repr(spec) not in cache:
-            cache[repr(spec)] = write_bag(tmp_path_factory.mktemp("bag"), spec)
-        return cache[repr(spec)]
-
-    return get
 
 
 def _invoke(src, out, *args):

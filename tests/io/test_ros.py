@@ -22,20 +22,6 @@ from tests.io.test_ros_helpers import (
 )
 
 
-@pytest.fixture(scope="module")
-def bag(tmp_path_factory):
-    """``bag(**spec)``: a recording written once per module and shared by the tests."""
-    cache = {}
-
-    def get(**kw):
-        spec = BagSpec(**kw)
-        if repr(spec) not in cache:
-            cache[repr(spec)] = write_bag(tmp_path_factory.mktemp("bag"), spec)
-        return cache[repr(spec)]
-
-    return get
-
-
 def _read(path, **kw):
     with warnings.catch_warnings():
         warnings.simplefilter("error")  # a clean recording imports without any warning

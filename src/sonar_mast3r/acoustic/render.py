@@ -27,7 +27,7 @@ import torch
 from sonar_mast3r.errors import ConfigError, PoseError
 from sonar_mast3r.io.camera import CameraModel
 from sonar_mast3r.io.grid import OccupancyGrid
-from sonar_mast3r.io.poses import ROTATION_TOL, validate_pose
+from sonar_mast3r.io.poses import validate_pose
 from sonar_mast3r.runtime import resolve_device
 
 _SQRT3 = math.sqrt(3.0)
@@ -583,21 +583,8 @@ def check_render_poses(T: torch.Tensor) -> None:
         shape = tuple(T.shape[1:]) if T.ndim == 3 and T.shape[0] == 1 else tuple(T.shape)
         raise PoseError("<T_WC>", f"T_WC must be (4, 4) or (P, 4, 4), got {shape}")
     M = T.detach().to("cpu", torch.float64).numpy()
-    if len(M) == 0:
-        return
-    R = M[:, :3, :3]
-    finite = np.isfinite(M).all(axis=(1, 2))
-    R = np.where(finite[:, None, None], R, 0.0)
-    err = np.abs(np.swapaxes(R, 1, 2) @ R - np.eye(3)).max(axis=(1, 2))
-    ok = (
-        finite
-        & (err <= ROTATION_TOL)
-        & (np.abs(M[:, 3] - [0.0, 0.0, 0.0, 1.0]).max(axis=1) <= 1e-9)
-        & (np.linalg.det(R) > 0)
-    )
-    if not ok.all():
-        k = int(np.argmin(ok))
-        validate_pose(M[k], "<T_WC>", "camera pose" if len(M) == 1 else f"camera pose {k}")
+    for k, pose in enumerate(M):  # a few poses per call: the rays are the cost, not this
+        validate_pose(pose, "<T_WC>", "camera pose" if len(M) == 1 else f"camera pose {k}")
 
 
 def check_max_range(max_range: float | None) -> float | None:

@@ -238,6 +238,14 @@ class _Timer:
         self._t, self._c = now, cpu
 
 
+def _seconds(t: Any) -> float:
+    """A timestamp as float seconds; NaN (written as null) when it is not a number."""
+    try:
+        return float(t)
+    except (TypeError, ValueError):
+        return math.nan
+
+
 def _check_strides(config: FusionConfig, H: int, W: int, n: int) -> None:
     """Strides that leave too few pixels of an (H, W) camera fail here, not mid-run; ``n``:
     the acoustic pixels the ``scale.acoustic_stride`` leaves."""
@@ -409,11 +417,7 @@ class Pipeline:
     # ------------------------------------------------------------------ API
     def drop(self, frame: CameraFrame, note: str = "real time: not processed") -> FrameResult:
         """Record a frame that was not processed (real-time mode falls behind)."""
-        try:
-            t = float(frame.timestamp)
-        except (TypeError, ValueError):
-            t = math.nan  # written as null
-        r = FrameResult(frame.index, t, "dropped", note=note)
+        r = FrameResult(frame.index, _seconds(frame.timestamp), "dropped", note=note)
         self.results.append(r)
         return r
 
@@ -426,11 +430,7 @@ class Pipeline:
             T_Wf = validate_pose(frame.pose, f"frame {frame.index}", "camera pose")
         except PoseError as exc:
             return self.drop(frame, f"invalid pose: {exc.problem}")
-        try:
-            t_ok = math.isfinite(float(frame.timestamp))
-        except (TypeError, ValueError):
-            t_ok = False
-        if not t_ok:  # the trajectory and frames.jsonl are keyed by it
+        if not math.isfinite(_seconds(frame.timestamp)):  # the trajectory is keyed by it
             return self.drop(frame, f"invalid timestamp {frame.timestamp!r}")
         ref = None if self.mode == "init" else self._reference()
         if ref is not None and self.model.needs_pose:
